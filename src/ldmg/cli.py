@@ -1,0 +1,39 @@
+"""The ``ldmg`` command line. Each subcommand lives in its own module, imported lazily,
+so that ``ldmg --help`` is fast and the core library never imports the benchmark."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, help). A module provides ``add_arguments(parser)`` and ``main(args) -> int``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("ldmg.cubes.collect", "collect scripted CubeTouch demonstrations"),
+    "show": ("ldmg.cubes.show", "draw a layout (several jittered draws overlaid)"),
+    "train": ("ldmg.training.cli", "train the base policy or the classifier"),
+    "eval": ("ldmg.evaluation.cli_eval", "evaluate guidance rules on layouts"),
+    "reproduce": ("ldmg.evaluation.cli_reproduce", "reproduce Table I and Fig. 2"),
+    "conditions": ("ldmg.latent.cli_conditions", "build latent guidance conditions"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="ldmg", description=__doc__)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        parser.print_help() if not argv or argv[0] in ("-h", "--help") else parser.parse_args(argv)
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    name = argv[0]
+    module = importlib.import_module(COMMANDS[name][0])
+    cmd_parser = argparse.ArgumentParser(prog=f"ldmg {name}", description=COMMANDS[name][1])
+    module.add_arguments(cmd_parser)
+    args = cmd_parser.parse_args(argv[1:])
+    return int(module.main(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

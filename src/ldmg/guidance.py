@@ -1,0 +1,195 @@
+"""Guidance composition rules as pure tensor functions.
+
+Every rule maps the attractive flow and the per-obstacle distances to one guidance
+direction ``g`` in flattened action-chunk space, to be injected into a DDIM step as
+``eps_hat = eps - s * sqrt(1 - alpha_bar_k) * g`` (paper eq. 2).
+
+Shapes (B: batch, J: obstacles, D: flattened action chunk, e.g. 16 x 2 = 32):
+
+- ``f``:         (B, D)     attractive flow, grad of d+ (eq. 3)
+- ``dist``:      (B, J)     soft-min distance d_j to each obstacle (eq. 4)
+- ``dist_grad``: (B, J, D)  grad of d_j; it points away from obstacle j
+
+No rule touches a model or an environment; all work on any dtype and device.
+The defaults are the paper's equations read literally; the other options are the
+readings the paper leaves open (see the README's ablation).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+Negatives = Literal["logsumexp", "mean"]
+RULES = ("none", "positive", "additive", "perp_neg", "ldmg", "ldmg_inflow")
+
+
+def _check(f: Tensor, dist: Tensor, dist_grad: Tensor) -> None:
+    if f.ndim != 2:
+        raise ValueError(f"f must be (B, D), got shape {tuple(f.shape)}")
+    b, d = f.shape
+    if dist.ndim != 2 or dist.shape[0] != b:
+        raise ValueError(f"dist must be (B={b}, J), got shape {tuple(dist.shape)}")
+    j = dist.shape[1]
+    if dist_grad.shape != (b, j, d):
+        raise ValueError(
+            f"dist_grad must be (B={b}, J={j}, D={d}), got shape {tuple(dist_grad.shape)}"
+        )
+
+
+def _unit(v: Tensor) -> tuple[Tensor, Tensor]:
+    """Unit vectors along the last dim, robust to tiny and huge entries.
+
+    Returns ``(u, ok)``: ``u`` has the shape of ``v`` (zeros where ``v`` is zero), ``ok``
+    is a bool mask of the leading dims, False where the vector has no direction.
+    """
+    scale = v.abs().amax(dim=-1, keepdim=True)
+    ok = (scale > 0) & torch.isfinite(scale)
+    safe = torch.where(ok, scale, torch.ones_like(scale))
+    w = v / safe
+    norm = torch.linalg.vector_norm(w, dim=-1, keepdim=True)
+    u = torch.where(ok, w / norm.clamp_min(torch.finfo(v.dtype).tiny), torch.zeros_like(w))
+    return u, ok.squeeze(-1)
+
+
+def negative_flow(dist: Tensor, dist_grad: Tensor, negatives: Negatives = "logsumexp") -> Tensor:
+    """The repulsive flow f- = -grad d-, (B, D).
+
+    ``logsumexp`` (eq. 1): d- = log sum_j exp(-d_j), so f- = sum_j softmax(-d)_j grad d_j:
+    the nearest obstacle dominates. ``mean`` (DynaGuide's toy weights, -1/J on each
+    obstacle's log-probability): f- = (1/J) sum_j grad d_j.
+    """
+    if dist.shape[1] == 0:
+        return dist_grad.new_zeros(dist_grad.shape[0], dist_grad.shape[2])
+    if negatives == "logsumexp":
+        w = torch.softmax(-dist, dim=1)
+    elif negatives == "mean":
+        w = torch.full_like(dist, 1.0 / dist.shape[1])
+    else:
+        raise ValueError(f"negatives must be 'logsumexp' or 'mean', got {negatives!r}")
+    return torch.einsum("bj,bjd->bd", w, dist_grad)
+
+
+def positive(f: Tensor, dist: Tensor | None = None, dist_grad: Tensor | None = None) -> Tensor:
+    """Positive-only guidance, g = f: the baseline that ignores obstacles. (B, D)."""
+    return f
+
+
+def additive(
+    f: Tensor, dist: Tensor, dist_grad: Tensor, negatives: Negatives = "logsumexp"
+) -> Tensor:
+    """Additive composition (DynaGuide, eq. 1): g = f + f-. (B, D)."""
+    _check(f, dist, dist_grad)
+    return f + negative_flow(dist, dist_grad, negatives)
+
+
+def perp_neg(
+    f: Tensor, dist: Tensor, dist_grad: Tensor, negatives: Negatives = "logsumexp"
+) -> Tensor:
+    """Perp-Neg: g = f + (f- - proj_f f-), the part of f- orthogonal to f. (B, D).
+
+    Where f = 0 the projection is taken as zero (g = f-).
+    """
+    _check(f, dist, dist_grad)
+    fm = negative_flow(dist, dist_grad, negatives)
+    u, _ = _unit(f)
+    return f + fm - (u * fm).sum(-1, keepdim=True) * u
+
+
+def modulation_eigenvalues(dist: Tensor, rho: float = 0.5) -> tuple[Tensor, Tensor, Tensor]:
+    """Eqs. 5 and 7: (Gamma, lambda_n, lambda_e), each (B, J).
+
+    Distances <= 0 (a log-sum-exp soft-min can dip below zero) are clamped to 0, so
+    Gamma = 1 there (lambda_n = 0: the normal component is removed entirely).
+    """
+    if not rho > 0:
+        raise ValueError(f"rho must be > 0, got {rho}")
+    gamma = 1.0 + dist.clamp_min(0.0).pow(1.0 / rho)
+    inv = 1.0 / gamma
+    return gamma, 1.0 - inv, 1.0 + inv
+
+
+def ldmg(
+    f: Tensor,
+    dist: Tensor,
+    dist_grad: Tensor,
+    rho: float = 0.5,
+    inflow_only: bool = False,
+) -> Tensor:
+    """Latent Dynamics Modulation Guidance, eqs. 5-8: g = M_1 M_2 ... M_J f. (B, D).
+
+    Each M_j = E_j D_j E_j^-1 with an orthonormal eigenbasis E_j = [n_j, T_j], which is
+    exactly the rank-1 update ``M v = l_e v + (l_n - l_e) n (n . v)``; M_J is applied
+    first. An obstacle whose gradient has zero norm is left out (M_j = I).
+
+    ``inflow_only`` (the "tail effect" rule of Khansari-Zadeh and Billard): where the
+    vector M_j acts on already points away from obstacle j (n_j . v >= 0), lambda_n is
+    replaced by 1, so only flow toward an obstacle is compressed.
+    """
+    _check(f, dist, dist_grad)
+    _, lam_n, lam_e = modulation_eigenvalues(dist, rho)
+    n, ok = _unit(dist_grad)  # (B, J, D), (B, J)
+    v = f
+    for j in reversed(range(dist.shape[1])):
+        nj = n[:, j]
+        proj = (nj * v).sum(-1, keepdim=True)  # (B, 1)
+        ln = lam_n[:, j : j + 1]
+        le = lam_e[:, j : j + 1]
+        if inflow_only:
+            ln = torch.where(proj >= 0, torch.ones_like(ln), ln)
+        mv = le * v + (ln - le) * proj * nj
+        v = torch.where(ok[:, j : j + 1], mv, v)
+    return v
+
+
+def modulation_matrix_dense(dist_grad_j: Tensor, dist_j: Tensor, rho: float = 0.5) -> Tensor:
+    """Reference dense construction M_j = E D E^-1 of eqs. 6-7, (B, D, D).
+
+    Builds an orthonormal basis E = [n, T] by QR and inverts it explicitly, as the
+    modulation literature does. Slow (O(D^3)); for tests and the benchmark only.
+    ``dist_grad_j``: (B, D), ``dist_j``: (B,).
+    """
+    b, d = dist_grad_j.shape
+    n, ok = _unit(dist_grad_j)
+    _, lam_n, lam_e = modulation_eigenvalues(dist_j[:, None], rho)
+    eye = torch.eye(d, dtype=n.dtype, device=n.device).expand(b, d, d)
+    # QR of [n, I] gives an orthonormal basis whose first column is +-n.
+    q, _ = torch.linalg.qr(torch.cat([n[:, :, None], eye], dim=2))
+    e = q[:, :, :d]
+    diag = torch.cat([lam_n, lam_e.expand(b, d - 1)], dim=1)
+    m = e @ torch.diag_embed(diag) @ torch.linalg.inv(e)
+    return torch.where(ok[:, None, None], m, eye)
+
+
+def ldmg_dense(f: Tensor, dist: Tensor, dist_grad: Tensor, rho: float = 0.5) -> Tensor:
+    """Eq. 8 with dense matrices, (B, D): the slow reference for :func:`ldmg`."""
+    _check(f, dist, dist_grad)
+    v = f
+    for j in reversed(range(dist.shape[1])):
+        m = modulation_matrix_dense(dist_grad[:, j], dist[:, j], rho)
+        v = (m @ v[:, :, None])[:, :, 0]
+    return v
+
+
+def apply_rule(
+    rule: str,
+    f: Tensor,
+    dist: Tensor,
+    dist_grad: Tensor,
+    negatives: Negatives = "logsumexp",
+    rho: float = 0.5,
+) -> Tensor:
+    """Dispatch by name: one of ``RULES`` except ``none``. Returns g, (B, D)."""
+    if rule == "positive":
+        return positive(f)
+    if rule == "additive":
+        return additive(f, dist, dist_grad, negatives)
+    if rule == "perp_neg":
+        return perp_neg(f, dist, dist_grad, negatives)
+    if rule == "ldmg":
+        return ldmg(f, dist, dist_grad, rho)
+    if rule == "ldmg_inflow":
+        return ldmg(f, dist, dist_grad, rho, inflow_only=True)
+    raise ValueError(f"rule must be one of {RULES[1:]}, got {rule!r}")
