@@ -1,0 +1,1 @@
+"""Evaluation of guidance rules on CubeTouch layouts (needs the ``bench`` extra)."""

@@ -1,0 +1,173 @@
+"""``ldmg eval``: arrival rates of guidance methods on layouts, with Wilson 95% CIs.
+
+Writes DIR/results.json (every setting, the checkpoints' hashes, per-cell counts, rates
+and intervals) and DIR/table.md (the paper's Table I layout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ldmg.cubes.layouts import get_layout
+from ldmg.evaluation.report import environment_info, format_table, table_caption, write_results
+from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.models.io import (
+    default_classifier_path,
+    default_policy_path,
+    load_classifier,
+    load_policy,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--layout",
+        action="append",
+        required=True,
+        metavar="NAME_OR_FILE",
+        help="a built-in layout or a layout JSON file; repeat for several",
+    )
+    p.add_argument(
+        "--methods",
+        default="none,additive,perp_neg,ldmg",
+        help=f"comma-separated, from {','.join(METHODS)}",
+    )
+    p.add_argument("--runs", type=int, default=50, help="episodes per cell")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--policy", type=Path, default=None, help="policy checkpoint directory")
+    p.add_argument("--classifier", type=Path, default=None, help="classifier checkpoint directory")
+    p.add_argument("--scale", type=float, default=1.0, help="guidance scale s (eq. 2)")
+    p.add_argument("--rho", type=float, default=0.5, help="LDMG's rho (eq. 5)")
+    p.add_argument("--substeps", type=int, default=4, help="M denoiser calls per DDIM step")
+    p.add_argument("--negatives", choices=["logsumexp", "mean"], default="logsumexp")
+    p.add_argument("--repeat", choices=["same_k", "renoise"], default="same_k")
+    p.add_argument("--horizon", type=int, default=400, help="control steps per episode")
+    p.add_argument(
+        "--n-action-steps",
+        type=int,
+        default=None,
+        help="actions executed per chunk (default: the policy's)",
+    )
+    p.add_argument(
+        "--batch",
+        type=int,
+        default=0,
+        help="episodes advanced together (0: all; 1: one rollout at a time)",
+    )
+    p.add_argument(
+        "--diagnostics",
+        action="store_true",
+        help="also save per-denoiser-call diagnostics to DIR/diagnostics.npz",
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def load_models(policy: Path | None, classifier: Path | None) -> tuple[Any, Any, dict]:
+    ppath = policy or default_policy_path()
+    cpath = classifier or default_classifier_path()
+    pol, clf = load_policy(ppath), load_classifier(cpath)
+    info = {"policy": pol.checkpoint, "classifier": clf.checkpoint}
+    return pol, clf, json.loads(json.dumps(info, default=str))
+
+
+def run_eval(
+    layouts: list[str],
+    methods: list[str],
+    runs: int,
+    seed: int,
+    settings: EvalSettings,
+    policy: Any,
+    classifier: Any,
+    progress: bool = True,
+    diagnostics: bool = False,
+) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """Run every (layout, method) cell. Returns the cell dicts and flattened diagnostics
+    keyed "layout/method/column"."""
+    cells, diag = [], {}
+    for lay in layouts:
+        for m in methods:
+            res = run_cell(
+                policy,
+                classifier,
+                lay,
+                m,
+                runs,
+                seed,
+                settings,
+                progress=progress,
+                collect_diagnostics=diagnostics,
+            )
+            d = res.to_dict()
+            cells.append(d)
+            rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
+            print(f"{res.layout:>16s} {m:>12s}: {rates}  ({res.wall_s:.1f} s)", flush=True)
+            if res.diagnostics:
+                for k, v in res.diagnostics.items():
+                    diag[f"{res.layout}/{m}/{k}"] = v
+    return cells, diag
+
+
+def main(args: argparse.Namespace) -> int:
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise SystemExit(f"--methods: unknown {bad}; choose from {', '.join(METHODS)}")
+    if args.runs < 1:
+        raise SystemExit(f"--runs must be >= 1, got {args.runs}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    layouts = [get_layout(lay) for lay in args.layout]
+    settings = EvalSettings(
+        scale=args.scale,
+        rho=args.rho,
+        substeps=args.substeps,
+        negatives=args.negatives,
+        repeat=args.repeat,
+        horizon=args.horizon,
+        n_action_steps=args.n_action_steps,
+        batch=args.batch,
+    )
+    policy, classifier, ckpts = load_models(args.policy, args.classifier)
+    config = {
+        "command": "ldmg eval",
+        "layouts": [lay.to_dict() for lay in layouts],
+        "methods": methods,
+        "runs": args.runs,
+        "seed": args.seed,
+        "settings": settings.to_dict(),
+        "schedule": policy.config.schedule.to_dict(),
+        "n_action_steps": settings.n_action_steps or policy.config.n_action_steps,
+        "checkpoints": ckpts,
+        "environment": environment_info(),
+    }
+    cells, diag = run_eval(
+        [lay.name for lay in layouts],
+        methods,
+        args.runs,
+        args.seed,
+        settings,
+        policy,
+        classifier,
+        not args.no_progress,
+        args.diagnostics,
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_results(args.out / "results.json", config, cells)
+    names = [lay.name for lay in layouts]
+    text = (
+        f"{table_caption(names, cells)}\n\n{format_table(cells, names, methods)}\n\n"
+        f"With Wilson 95% intervals:\n\n{format_table(cells, names, methods, True)}\n"
+    )
+    (args.out / "table.md").write_text(text)
+    if diag:
+        np.savez_compressed(args.out / "diagnostics.npz", **diag)
+    print(text)
+    return 0

@@ -1,0 +1,158 @@
+"""The evaluation harness on tiny untrained models: shapes, counts, seeding, CLI output."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ldmg.evaluation.rollout import EvalSettings, episode_seed, run_cell
+from ldmg.evaluation.stats import wilson_interval
+from ldmg.models.classifier import ClassifierConfig, NoisyChunkClassifier
+from ldmg.models.policy import DiffusionPolicy, PolicyConfig
+
+
+@pytest.fixture(scope="module")
+def tiny_models():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(PolicyConfig(down_dims=(8, 16), step_embed_dim=8, n_groups=4)).eval()
+    clf = NoisyChunkClassifier(ClassifierConfig(hidden_dim=16, n_layers=1)).eval()
+    return policy, clf
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(46, 50)
+    assert abs(lo - 0.8112) < 1e-3 and abs(hi - 0.9685) < 1e-3
+    assert wilson_interval(0, 50)[0] == 0.0 and wilson_interval(50, 50)[1] == 1.0
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_settings_validation_names_the_field():
+    with pytest.raises(ValueError, match="horizon"):
+        EvalSettings(horizon=0)
+    with pytest.raises(ValueError, match="rho"):
+        EvalSettings(rho=-1)
+    with pytest.raises(ValueError, match="method"):
+        EvalSettings().guidance("sum")
+    g = EvalSettings().guidance("none")
+    assert g.scale == 0.0 and g.repeats == 4  # DynaGuide's control: s = 0, same M repeats
+
+
+@pytest.mark.parametrize("method", ["none", "ldmg"])
+def test_cell_counts_sum_and_seed_reproduces(tiny_models, method):
+    policy, clf = tiny_models
+    s = EvalSettings(horizon=12, substeps=1)
+    a = run_cell(
+        policy,
+        clf,
+        "cube_blockade",
+        method,
+        4,
+        seed=3,
+        settings=s,
+        progress=False,
+        record_trajectories=True,
+        collect_diagnostics=True,
+    )
+    b = run_cell(policy, clf, "cube_blockade", method, 4, seed=3, settings=s, progress=False)
+    d = a.to_dict()
+    assert sum(d["counts"].values()) == 4
+    assert abs(sum(d["rates"].values()) - 1) < 1e-9
+    assert np.array_equal(a.outcomes, b.outcomes) and np.array_equal(a.steps, b.steps)
+    assert all(len(t) == st + 1 for t, st in zip(a.trajectories, a.steps, strict=True))
+    assert (a.steps <= 12).all()
+    if method == "ldmg":
+        assert a.diagnostics["cos_f_n"].shape[1] == 3
+    else:
+        assert a.diagnostics is None
+
+
+def test_methods_share_start_states(tiny_models):
+    policy, clf = tiny_models
+    s = EvalSettings(horizon=1, substeps=1)
+    a = run_cell(
+        policy,
+        clf,
+        "diagonal",
+        "none",
+        3,
+        seed=1,
+        settings=s,
+        progress=False,
+        record_trajectories=True,
+    )
+    b = run_cell(
+        policy,
+        clf,
+        "diagonal",
+        "additive",
+        3,
+        seed=1,
+        settings=s,
+        progress=False,
+        record_trajectories=True,
+    )
+    for ta, tb in zip(a.trajectories, b.trajectories, strict=True):
+        assert np.array_equal(ta[0], tb[0])
+    assert episode_seed(0, 1) != episode_seed(1, 0)
+
+
+def test_one_at_a_time_mode_runs_same_episodes(tiny_models):
+    policy, clf = tiny_models
+    s1 = EvalSettings(horizon=3, substeps=1, batch=1)
+    r = run_cell(
+        policy,
+        clf,
+        "cube_blockade",
+        "positive",
+        2,
+        seed=0,
+        settings=s1,
+        progress=False,
+        record_trajectories=True,
+    )
+    assert r.runs == 2 and len(r.trajectories) == 2
+
+
+def test_eval_cli_writes_results_and_table(tiny_models, tmp_path, monkeypatch):
+    from ldmg import cli
+    from ldmg.evaluation import cli_eval
+
+    policy, clf = tiny_models
+    policy.checkpoint = {"path": "tiny", "sha256": "0" * 64}
+    clf.checkpoint = {"path": "tiny", "sha256": "1" * 64}
+    monkeypatch.setattr(
+        cli_eval, "load_models", lambda p, c: (policy, clf, {"policy": policy.checkpoint})
+    )
+    rc = cli.main(
+        [
+            "eval",
+            "--layout",
+            "cube_blockade",
+            "--layout",
+            "diagonal",
+            "--methods",
+            "none,ldmg",
+            "--runs",
+            "2",
+            "--seed",
+            "0",
+            "--horizon",
+            "5",
+            "--substeps",
+            "1",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert len(res["cells"]) == 4
+    cell = res["cells"][0]
+    assert set(cell["counts"]) == {"blue", "red", "green", "yellow", "none"}
+    assert sum(cell["counts"].values()) == 2
+    assert res["config"]["settings"]["substeps"] == 1
+    table = (tmp_path / "table.md").read_text()
+    assert "cube_blockade / diagonal" in table and "LDMG" in table and " / " in table
