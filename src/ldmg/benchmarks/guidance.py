@@ -95,9 +95,12 @@ def step_table(batch: int, min_run_time: float, j: int = 3) -> list[str]:
     torch.manual_seed(0)
     model = _Denoiser()
     clf = torch.nn.Sequential(
-        torch.nn.Linear(32 + 20, 256), torch.nn.Mish(), torch.nn.Linear(256, 256),
-        torch.nn.Mish(), torch.nn.Linear(256, j + 1),
-    )  # fmt: skip
+        torch.nn.Linear(32 + 20, 256),
+        torch.nn.Mish(),
+        torch.nn.Linear(256, 256),
+        torch.nn.Mish(),
+        torch.nn.Linear(256, j + 1),
+    )
     scorer = ClassifierScorer(
         lambda x, k, c: clf(torch.cat([x.flatten(1), c], 1)), 0, list(range(1, j + 1))
     )

@@ -136,8 +136,10 @@ def make_scorer(classifier: torch.nn.Module, layout: Layout) -> ClassifierScorer
 
 def _running_rates(outcomes: np.ndarray, done: np.ndarray) -> dict[str, str]:
     n = max(int(done.sum()), 1)
-    out = {name[0].upper(): f"{(outcomes[done] == i).sum() / n:.0%}" for i, name in
-           enumerate(CUBE_NAMES)}  # fmt: skip
+    out = {
+        name[0].upper(): f"{(outcomes[done] == i).sum() / n:.0%}"
+        for i, name in enumerate(CUBE_NAMES)
+    }
     out["none"] = f"{(outcomes[done] < 0).sum() / n:.0%}"
     return out
 

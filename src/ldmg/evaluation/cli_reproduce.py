@@ -1,0 +1,339 @@
+"""``ldmg reproduce``: Table I and Fig. 2 of the paper, and (``--ablation``) the readings
+the paper leaves open.
+
+Default: Cube Blockade and Diagonal, the paper's four methods, 50 runs per cell, the
+shipped checkpoints, the paper's settings as written (s = 1, rho = 0.5, 10 DDIM steps,
+M = 4, horizon 400, eq. 1's log-sum-exp). Writes results/results.json,
+results/table1.md (next to the paper's numbers) and the figures under results/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ldmg.evaluation.cli_eval import load_models
+from ldmg.evaluation.report import (
+    METHOD_LABELS,
+    environment_info,
+    format_table,
+    table_caption,
+    write_results,
+)
+from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.models.io import default_classifier_path, load_classifier
+
+LAYOUTS = ("cube_blockade", "diagonal")
+PAPER_METHODS = ("none", "additive", "perp_neg", "ldmg")
+# Table I of the paper (50 runs per cell), Blockade / Diagonal, in percent.
+PAPER_TABLE1 = {
+    "none": {
+        "blue": (34, 8),
+        "red": (44, 38),
+        "green": (22, 10),
+        "yellow": (0, 42),
+        "none": (0, 2),
+    },
+    "additive": {
+        "blue": (38, 40),
+        "red": (2, 58),
+        "green": (44, 0),
+        "yellow": (16, 2),
+        "none": (0, 0),
+    },
+    "perp_neg": {
+        "blue": (54, 96),
+        "red": (44, 2),
+        "green": (0, 0),
+        "yellow": (2, 2),
+        "none": (0, 0),
+    },
+    "ldmg": {"blue": (92, 100), "red": (4, 0), "green": (2, 0), "yellow": (2, 0), "none": (0, 0)},
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--runs", type=int, default=None, help="runs per cell (default 50; 200 with --ablation)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results"))
+    p.add_argument("--policy", type=Path, default=None)
+    p.add_argument("--classifier", type=Path, default=None)
+    p.add_argument(
+        "--ablation",
+        action="store_true",
+        help="vary one factor at a time over every method (see the README)",
+    )
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _paper_table() -> str:
+    cols = ["Blue% ↑", "Red% ↓", "Green% ↓", "Yellow% ↓", "None%"]
+    lines = ["| Method | " + " | ".join(cols) + " |", "|---" * 6 + "|"]
+    for m, row in PAPER_TABLE1.items():
+        vals = [f"{a} / {b}" for a, b in row.values()]
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def _cell(cells: list[dict], layout: str, method: str) -> dict:
+    return next(c for c in cells if c["layout"] == layout and c["method"] == method)
+
+
+def comparison_text(cells: list[dict], layouts: tuple[str, ...] = LAYOUTS) -> str:
+    """A plain statement of what was measured against the paper's claims, from the numbers."""
+    out = []
+    for li, lay in enumerate(layouts):
+        blue = {m: _cell(cells, lay, m) for m in PAPER_METHODS}
+        parts = []
+        for m in PAPER_METHODS:
+            c = blue[m]
+            lo, hi = (100 * v for v in c["ci95"]["blue"])
+            parts.append(
+                f"{METHOD_LABELS[m]} {100 * c['rates']['blue']:.0f}% [{lo:.0f}, {hi:.0f}] "
+                f"(paper {PAPER_TABLE1[m]['blue'][li]}%)"
+            )
+        out.append(f"- **{lay}**, Blue% with Wilson 95% CI: " + "; ".join(parts) + ".")
+        ld, ad, pn = (blue[m] for m in ("ldmg", "additive", "perp_neg"))
+        gap = 100 * (ld["rates"]["blue"] - ad["rates"]["blue"])
+        sep = ld["ci95"]["blue"][0] > ad["ci95"]["blue"][1]
+        below = ld["ci95"]["blue"][1] < ad["ci95"]["blue"][0]
+        verdict = (
+            "above Additive with non-overlapping intervals"
+            if sep
+            else "below Additive with non-overlapping intervals"
+            if below
+            else "not separable from Additive at this sample size (intervals overlap)"
+        )
+        order = sorted(("additive", "perp_neg", "ldmg"), key=lambda m: -blue[m]["rates"]["blue"])
+        out.append(
+            f"  LDMG − Additive = {gap:+.0f} points: {verdict}. Paper's claim on this layout: "
+            f"LDMG {PAPER_TABLE1['ldmg']['blue'][li]}% vs Additive "
+            f"{PAPER_TABLE1['additive']['blue'][li]}%. Measured order of Blue%: "
+            + " > ".join(METHOD_LABELS[m] for m in order)
+            + f" (paper: LDMG > Perp-Neg > Additive); Perp-Neg {100 * pn['rates']['blue']:.0f}%."
+        )
+    return "\n".join(out)
+
+
+def _settings_line(s: EvalSettings) -> str:
+    return (
+        f"s = {s.scale}, rho = {s.rho}, M = {s.substeps} ({s.repeat}), negatives = "
+        f"{s.negatives}, horizon {s.horizon}"
+    )
+
+
+def reproduce_main(args: argparse.Namespace) -> int:
+    runs = args.runs or 50
+    policy, classifier, ckpts = load_models(args.policy, args.classifier)
+    settings = EvalSettings()
+    t0 = time.perf_counter()
+    results = []
+    cells = []
+    for lay in LAYOUTS:
+        for m in PAPER_METHODS:
+            r = run_cell(
+                policy,
+                classifier,
+                lay,
+                m,
+                runs,
+                args.seed,
+                settings,
+                progress=not args.no_progress,
+                record_trajectories=True,
+                collect_diagnostics=True,
+            )
+            results.append(r)
+            cells.append(r.to_dict())
+            print(
+                f"{lay:>14s} {m:>9s}: Blue {100 * r.to_dict()['rates']['blue']:.0f}% "
+                f"({r.wall_s:.1f} s)",
+                flush=True,
+            )
+    eval_s = time.perf_counter() - t0
+    config = {
+        "command": "ldmg reproduce",
+        "layouts": list(LAYOUTS),
+        "methods": list(PAPER_METHODS),
+        "runs": runs,
+        "seed": args.seed,
+        "settings": settings.to_dict(),
+        "schedule": policy.config.schedule.to_dict(),
+        "n_action_steps": policy.config.n_action_steps,
+        "checkpoints": ckpts,
+        "environment": environment_info(),
+        "eval_wall_s": round(eval_s, 1),
+    }
+    out: Path = args.out
+    write_results(out / "results.json", config, cells)
+    diag = {
+        f"{r.layout}/{r.method}/{k}": v
+        for r in results
+        if r.diagnostics
+        for k, v in r.diagnostics.items()
+    }
+    if diag:
+        np.savez_compressed(out / "diagnostics.npz", **diag)
+    fig_paths: list[Path] = []
+    fig_s = 0.0
+    if not args.no_figures:
+        from ldmg.evaluation.figures import make_figures
+
+        t1 = time.perf_counter()
+        fig_paths = make_figures(
+            policy,
+            classifier,
+            out,
+            layouts=LAYOUTS,
+            seed=args.seed,
+            settings=settings,
+            cells=results,
+        )
+        fig_s = time.perf_counter() - t1
+    text = [
+        "# Table I, reproduced",
+        "",
+        f"Measured by `ldmg reproduce` ({_settings_line(settings)}; {runs} runs per cell, "
+        f"seed {args.seed}; evaluation {eval_s:.0f} s, figures {fig_s:.0f} s, on "
+        f"{torch.get_num_threads()} CPU thread(s)).",
+        "",
+        table_caption(list(LAYOUTS), cells),
+        "",
+        format_table(cells, LAYOUTS, PAPER_METHODS),
+        "",
+        "With Wilson 95% intervals:",
+        "",
+        format_table(cells, LAYOUTS, PAPER_METHODS, with_ci=True),
+        "",
+        "## The paper's Table I (50 runs per cell)",
+        "",
+        _paper_table(),
+        "",
+        "## Comparison",
+        "",
+        comparison_text(cells),
+        "",
+    ]
+    if fig_paths:
+        text += ["## Figures", ""] + [f"- `{p.as_posix()}`" for p in fig_paths] + [""]
+    (out / "table1.md").write_text("\n".join(text))
+    print("\n".join(text))
+    return 0
+
+
+def ablation_configs(runs: int) -> list[tuple[str, EvalSettings, str]]:
+    """(name, settings, classifier variant): the defaults, then one factor at a time."""
+    base = EvalSettings()
+    return [
+        ("default", base, "ce"),
+        ("negatives=mean", dataclasses.replace(base, negatives="mean"), "ce"),
+        ("repeat=renoise", dataclasses.replace(base, repeat="renoise"), "ce"),
+        ("s=0.5", dataclasses.replace(base, scale=0.5), "ce"),
+        ("s=2", dataclasses.replace(base, scale=2.0), "ce"),
+        ("classifier=softmax_ce", base, "softmax_ce"),
+    ]
+
+
+def ablation_main(args: argparse.Namespace) -> int:
+    runs = args.runs or 200
+    policy, classifier, ckpts = load_models(args.policy, args.classifier)
+    classifiers = {
+        "ce": classifier,
+        "softmax_ce": load_classifier(default_classifier_path("softmax_ce")),
+    }
+    ckpts["classifier_softmax_ce"] = classifiers["softmax_ce"].checkpoint
+    out: Path = args.out / "ablation"
+    cells: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for name, settings, variant in ablation_configs(runs):
+        for lay in LAYOUTS:
+            for m in METHODS:
+                # "none" ignores s, the negatives and the classifier: run it once per repeat mode.
+                if m == "none" and name not in ("default", "repeat=renoise"):
+                    continue
+                r = run_cell(
+                    policy,
+                    classifiers[variant],
+                    lay,
+                    m,
+                    runs,
+                    args.seed,
+                    settings,
+                    progress=not args.no_progress,
+                )
+                d = r.to_dict()
+                d["config"] = name
+                d["settings"] = settings.to_dict()
+                d["classifier"] = variant
+                cells.append(d)
+                print(
+                    f"{name:>22s} {lay:>14s} {m:>12s}: Blue {100 * d['rates']['blue']:.0f}% "
+                    f"({r.wall_s:.1f} s)",
+                    flush=True,
+                )
+                write_results(out / "results.json", {"partial": True}, cells)
+    wall = time.perf_counter() - t0
+    config = {
+        "command": "ldmg reproduce --ablation",
+        "runs": runs,
+        "seed": args.seed,
+        "configs": {
+            n: {"settings": s.to_dict(), "classifier": v} for n, s, v in ablation_configs(runs)
+        },
+        "checkpoints": ckpts,
+        "environment": environment_info(),
+        "wall_s": round(wall, 1),
+    }
+    write_results(out / "results.json", config, cells)
+    (out / "ablation.md").write_text(ablation_table(cells, runs, wall))
+    print((out / "ablation.md").read_text())
+    return 0
+
+
+def ablation_table(cells: list[dict], runs: int, wall_s: float) -> str:
+    """One table: rows (config, method), columns Blue% [CI] per layout and Red% per layout."""
+    lines = [
+        "# Ablation",
+        "",
+        f"`ldmg reproduce --ablation`: {runs} runs per cell, one factor varied at a time from "
+        f"the defaults; {wall_s / 60:.0f} min. Blue% and Red% with Wilson 95% intervals.",
+        "",
+        "| config | method | "
+        + " | ".join(f"Blue% {lay}" for lay in LAYOUTS)
+        + " | "
+        + " | ".join(f"Red% {lay}" for lay in LAYOUTS)
+        + " |",
+        "|---" * (2 + 2 * len(LAYOUTS)) + "|",
+    ]
+    configs = list(dict.fromkeys(c["config"] for c in cells))
+    for name in configs:
+        for m in METHODS:
+            row = [c for c in cells if c["config"] == name and c["method"] == m]
+            if not row:
+                continue
+            vals = []
+            for outcome in ("blue", "red"):
+                for lay in LAYOUTS:
+                    c = next((x for x in row if x["layout"] == lay), None)
+                    if c is None:
+                        vals.append("–")
+                        continue
+                    lo, hi = (100 * v for v in c["ci95"][outcome])
+                    vals.append(f"{100 * c['rates'][outcome]:.0f} [{lo:.0f}, {hi:.0f}]")
+            lines.append(f"| {name} | {METHOD_LABELS[m]} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.runs is not None and args.runs < 1:
+        raise SystemExit(f"--runs must be >= 1, got {args.runs}")
+    return ablation_main(args) if args.ablation else reproduce_main(args)
