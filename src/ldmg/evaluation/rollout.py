@@ -11,7 +11,7 @@ the methods of one seed are compared on the same start states (paired).
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -24,8 +24,9 @@ from ldmg.cubes.env import CubeTouchEnv
 from ldmg.cubes.layouts import Layout, get_layout
 from ldmg.evaluation.stats import wilson_interval
 from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
-from ldmg.scorers import ClassifierScorer
+from ldmg.scorers import ClassifierScorer, Scorer
 
+ScorerFactory = Callable[[Layout, list[dict]], Scorer]
 METHODS = ("none", "positive", "additive", "perp_neg", "ldmg", "ldmg_inflow")
 OUTCOMES = (*CUBE_NAMES, "none")
 
@@ -156,6 +157,7 @@ def run_cell(
     record_trajectories: bool = False,
     collect_diagnostics: bool = False,
     start_states: Sequence[dict] | None = None,
+    scorer_factory: ScorerFactory | None = None,
 ) -> CellResult:
     """Run ``runs`` episodes of ``method`` on ``layout``; see the module docstring.
 
@@ -163,16 +165,21 @@ def run_cell(
     classifier: the noise-augmented classifier (unused for ``none``).
     start_states: optional full states (``CubeTouchEnv.get_full_state``) to start from
     instead of the layout's draws.
+    scorer_factory: builds the scorer at each re-planning step from the layout and the
+    full states of the running environments (e.g. to encode rendered images once per
+    step for a latent-dynamics scorer). Default: the classifier scorer.
     """
     settings = settings or EvalSettings()
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     layout = get_layout(layout)
     guidance = settings.guidance(method)
-    if guidance.guided and classifier is None:
-        raise ValueError(f"method {method!r} needs a classifier")
+    if guidance.guided and classifier is None and scorer_factory is None:
+        raise ValueError(f"method {method!r} needs a classifier or a scorer_factory")
     sampler = GuidedDDIMSampler(policy.config.schedule, guidance)
-    scorer = make_scorer(classifier, layout) if guidance.guided else None
+    scorer = None
+    if guidance.guided and scorer_factory is None:
+        scorer = make_scorer(classifier, layout)
     n_exec = settings.n_action_steps or policy.config.n_action_steps
     horizon_t = policy.config.horizon
     if n_exec > horizon_t:
@@ -205,6 +212,8 @@ def run_cell(
         while live.any():
             rows = np.flatnonzero(live)
             obs = torch.from_numpy(hist_arr[rows])
+            if guidance.guided and scorer_factory is not None:
+                scorer = scorer_factory(layout, [envs[j].get_full_state() for j in rows])
             out = policy.predict_action(
                 obs,
                 sampler=sampler,
