@@ -17,6 +17,7 @@ import torch
 from ldmg.cubes.layouts import get_layout
 from ldmg.evaluation.report import environment_info, format_table, table_caption, write_results
 from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.latent.eval import add_latent_arguments, build_scorer_factory
 from ldmg.models.io import (
     default_classifier_path,
     default_policy_path,
@@ -68,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
+    add_latent_arguments(p)  # --scorer {classifier,latent}, --phi, --variant, --sigma, ...
 
 
 def load_models(policy: Path | None, classifier: Path | None) -> tuple[Any, Any, dict]:
@@ -88,6 +90,7 @@ def run_eval(
     classifier: Any,
     progress: bool = True,
     diagnostics: bool = False,
+    scorer_factory: Any = None,
 ) -> tuple[list[dict], dict[str, np.ndarray]]:
     """Run every (layout, method) cell. Returns the cell dicts and flattened diagnostics
     keyed "layout/method/column"."""
@@ -104,6 +107,7 @@ def run_eval(
                 settings,
                 progress=progress,
                 collect_diagnostics=diagnostics,
+                scorer_factory=scorer_factory,
             )
             d = res.to_dict()
             cells.append(d)
@@ -135,6 +139,7 @@ def main(args: argparse.Namespace) -> int:
         n_action_steps=args.n_action_steps,
         batch=args.batch,
     )
+    factory = build_scorer_factory(args)  # None for --scorer classifier
     policy, classifier, ckpts = load_models(args.policy, args.classifier)
     config = {
         "command": "ldmg eval",
@@ -158,7 +163,9 @@ def main(args: argparse.Namespace) -> int:
         classifier,
         not args.no_progress,
         args.diagnostics,
+        scorer_factory=factory,
     )
+    config["scorer"] = factory.info if factory is not None else {"kind": "classifier"}
     args.out.mkdir(parents=True, exist_ok=True)
     write_results(args.out / "results.json", config, cells)
     names = [lay.name for lay in layouts]

@@ -1,0 +1,354 @@
+"""``ldmg collect``: scripted CubeTouch demonstrations into a zarr store.
+
+The run is cut into shards of ``--shard-size`` episodes (default 500 = 125 layouts). Shard
+``s`` draws everything from ``numpy.random.SeedSequence([seed, s])``, so the data depend on
+the seed (and the shard size) only, never on the number of workers. Each layout drawn from
+the ``random`` distribution is demonstrated toward all four cubes (one kept demo per cube,
+labels 0..3, up to 10 tries per cube); a layout where some cube fails 10 times is dropped
+with all its demos and a new one drawn. Workers write each finished shard atomically (a
+temporary file, then a rename) into ``OUT.shards/``; a rerun skips the shards that exist, so a
+killed run continues where it stopped and never keeps half an episode. Once every shard
+exists they are assembled into the zarr store at ``--out`` (written beside it, then renamed)
+and a picture of some demonstrations is written next to it (``OUT`` minus ``.zarr`` plus
+``.paths.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import shutil
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ldmg.cubes.data import FORMAT_VERSION, STEP_KEYS, write_store
+from ldmg.cubes.expert import MAX_DEMO_STEPS, BezierExpert, run_demo
+from ldmg.cubes.layouts import LAYOUTS
+
+__all__ = ["FORMAT_VERSION", "add_arguments", "collect", "collect_shard", "main", "shard_sizes"]
+
+MAX_FAILURES = 10  # tries per cube before its layout is dropped
+OUTCOMES = ("ok", "wrong_cube", "too_early", "out_of_bounds", "timeout")
+
+
+def shard_sizes(episodes: int, shard_size: int) -> list[int]:
+    """Episodes per shard: full shards of ``shard_size`` and one smaller last shard."""
+    if episodes <= 0 or episodes % 4:
+        raise ValueError(f"--episodes: must be a positive multiple of 4, got {episodes}")
+    if shard_size <= 0 or shard_size % 4:
+        raise ValueError(f"--shard-size: must be a positive multiple of 4, got {shard_size}")
+    full, rest = divmod(episodes, shard_size)
+    return [shard_size] * full + ([rest] if rest else [])
+
+
+def collect_shard(seed: int, shard_index: int, n_episodes: int) -> dict[str, Any]:
+    """Collect one shard (``n_episodes`` a multiple of 4). Returns per-step arrays (the keys of
+    :data:`STEP_KEYS`), per-episode ``length``, ``label``, ``layout`` (index of the kept layout
+    inside the shard), ``waypoint`` (the plan bent through a waypoint), and counters."""
+    from ldmg.cubes.env import CubeTouchEnv
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(shard_index)]))
+    env = CubeTouchEnv(obs_mode="state", max_episode_steps=MAX_DEMO_STEPS)
+    expert = BezierExpert()
+    layout = LAYOUTS["random"]
+    kept: list[list] = []
+    outcomes: Counter[str] = Counter()
+    first = Counter()
+    drawn = dropped = unchecked = 0
+    while len(kept) < n_episodes // 4:
+        agent, cubes, angles = layout.sample(rng)
+        drawn += 1
+        state = {
+            "agent_pos": agent,
+            "agent_vel": np.zeros(2),
+            "cube_pos": cubes,
+            "cube_angle": angles,
+        }
+        demos = []
+        for target in range(4):
+            for attempt in range(MAX_FAILURES):
+                demo = run_demo(env, target, rng, expert, start_state=state)
+                outcomes[demo.outcome] += 1
+                unchecked += not demo.plan.checked
+                if attempt == 0:
+                    first["tries"] += 1
+                    first["ok"] += demo.success
+                if demo.success:
+                    demos.append(demo)
+                    break
+            else:
+                break
+        if len(demos) < 4:
+            dropped += 1
+            continue
+        kept.append(demos)
+    env.close()
+    flat = [d for demos in kept for d in demos]
+    out: dict[str, Any] = {k: np.concatenate([getattr(d, k) for d in flat]) for k in STEP_KEYS}
+    out["length"] = np.array([d.length for d in flat], np.int64)
+    out["label"] = np.array([d.target for d in flat], np.int64)
+    out["layout"] = np.repeat(np.arange(len(kept), dtype=np.int64), 4)
+    out["waypoint"] = np.array([d.plan.waypoint is not None for d in flat], bool)
+    counters = {f"outcome_{k}": outcomes[k] for k in OUTCOMES}
+    counters.update(
+        layouts_drawn=drawn,
+        layouts_dropped=dropped,
+        first_attempts=first["tries"],
+        first_attempt_successes=first["ok"],
+        unchecked_plans=unchecked,
+    )
+    for k, v in counters.items():
+        out[k] = np.array(v, np.int64)
+    return out
+
+
+# ----------------------------------------------------------------------------- shards on disk
+
+
+def _shard_path(shard_dir: Path, s: int) -> Path:
+    return shard_dir / f"shard_{s:05d}.npz"
+
+
+def _write_atomic(path: Path, arrays: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(buf.getbuffer())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _load_shard(path: Path) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except Exception:  # a damaged file is recollected
+        return None
+
+
+def _work(job: tuple[int, int, int, str]) -> tuple[int, int]:
+    seed, s, n, shard_dir = job
+    arrays = collect_shard(seed, s, n)
+    _write_atomic(_shard_path(Path(shard_dir), s), arrays)
+    return s, n
+
+
+# ----------------------------------------------------------------------------- assembly
+
+
+def _params(seed: int, episodes: int, shard_size: int) -> dict[str, Any]:
+    return {"seed": seed, "episodes": episodes, "shard_size": shard_size, "version": FORMAT_VERSION}
+
+
+def _assemble(
+    out: Path, shard_dir: Path, sizes: list[int], params: dict[str, Any], extra: dict
+) -> dict:
+    parts = []
+    for s in range(len(sizes)):
+        part = _load_shard(_shard_path(shard_dir, s))
+        if part is None:
+            raise RuntimeError(f"shard {s} is missing or damaged; rerun to recollect it")
+        parts.append(part)
+    data = {k: np.concatenate([p[k] for p in parts]) for k in STEP_KEYS}
+    lengths = np.concatenate([p["length"] for p in parts])
+    labels = np.concatenate([p["label"] for p in parts])
+    offsets = np.cumsum([0] + [int(p["layout"].max()) + 1 for p in parts[:-1]])
+    layout_id = np.concatenate([p["layout"] + off for p, off in zip(parts, offsets, strict=True)])
+    waypoint = np.concatenate([p["waypoint"] for p in parts])
+    counters: dict[str, int] = {}
+    for k in parts[0]:
+        if parts[0][k].ndim == 0:
+            counters[k] = int(sum(int(p[k]) for p in parts))
+    episode_ends = np.cumsum(lengths).astype(np.int64)
+    n_steps = int(episode_ends[-1])
+    assert all(len(v) == n_steps for v in data.values())
+
+    stats = {
+        "steps": n_steps,
+        "mean_episode_length": float(lengths.mean()),
+        "label_counts": np.bincount(labels, minlength=4).tolist(),
+        "waypoint_fraction": float(waypoint.mean()),
+        "first_attempt_success_rate": counters["first_attempt_successes"]
+        / max(1, counters["first_attempts"]),
+        **counters,
+    }
+    write_store(
+        out,
+        data,
+        episode_ends,
+        labels,
+        layout_id,
+        extra_meta={"waypoint": waypoint},
+        attrs={
+            **params,
+            "n_layouts": int(layout_id.max()) + 1,
+            "stats": stats,
+            **extra,
+        },
+    )
+    return stats
+
+
+def _store_matches(out: Path, params: dict[str, Any]) -> bool:
+    import zarr
+
+    try:
+        attrs = dict(zarr.open_group(str(out), mode="r").attrs)
+    except Exception:
+        return False
+    return all(attrs.get(k) == v for k, v in params.items())
+
+
+def collect(
+    out: str | os.PathLike[str],
+    episodes: int,
+    seed: int = 0,
+    workers: int = 2,
+    shard_size: int = 500,
+    progress: bool = True,
+    keep_shards: bool = False,
+    overwrite: bool = False,
+    paths_png: str | os.PathLike[str] | None = "auto",
+) -> dict[str, Any]:
+    """Collect ``episodes`` demonstrations into the zarr store ``out`` (see the module doc).
+    Returns the store's stats plus ``seconds`` (this call's wall time)."""
+    from tqdm import tqdm
+
+    t0 = time.time()
+    out = Path(out)
+    sizes = shard_sizes(int(episodes), int(shard_size))
+    params = _params(int(seed), int(episodes), int(shard_size))
+    if out.exists():
+        if not overwrite and _store_matches(out, params):
+            print(f"{out} is already complete for these arguments; nothing to do")
+            import zarr
+
+            return {**dict(zarr.open_group(str(out), mode="r").attrs)["stats"], "seconds": 0.0}
+        if not overwrite:
+            raise FileExistsError(
+                f"{out} exists and was made with other arguments; pass --overwrite"
+            )
+    shard_dir = out.with_name(out.name + ".shards")
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    manifest = shard_dir / "manifest.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        if old != params:
+            raise ValueError(
+                f"{shard_dir} holds shards of another run ({old}); delete it or rerun with "
+                "the same --episodes/--seed/--shard-size"
+            )
+    else:
+        manifest.write_text(json.dumps(params) + "\n")
+
+    todo = []
+    done_eps = 0
+    for s, n in enumerate(sizes):
+        path = _shard_path(shard_dir, s)
+        if path.exists() and _load_shard(path) is not None:
+            done_eps += n
+        else:
+            todo.append((int(seed), s, n, str(shard_dir)))
+    bar = tqdm(
+        total=int(episodes), initial=done_eps, unit="ep", disable=not progress, smoothing=0.05
+    )
+    if done_eps:
+        bar.write(f"resuming: {len(sizes) - len(todo)} of {len(sizes)} shards already collected")
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for job in todo:
+                bar.update(_work(job)[1])
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(processes=int(workers)) as pool:
+                for _, n in pool.imap_unordered(_work, todo):
+                    bar.update(n)
+    finally:
+        bar.close()
+    t_collect = time.time() - t0
+    stats = _assemble(
+        out, shard_dir, sizes, params, {"collect_seconds_last_run": round(t_collect, 1)}
+    )
+    if not keep_shards:
+        shutil.rmtree(shard_dir)
+    if paths_png == "auto":
+        name = out.name[: -len(".zarr")] if out.name.endswith(".zarr") else out.name
+        paths_png = out.with_name(name + ".paths.png")
+    if paths_png:
+        from ldmg.cubes.data import CubeDataset
+        from ldmg.cubes.show import plot_demo_paths
+
+        plot_demo_paths(CubeDataset(out), paths_png, seed=int(seed))
+    stats["seconds"] = time.time() - t0
+    return stats
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--episodes", type=int, default=100_000, help="demonstrations (multiple of 4)"
+    )
+    parser.add_argument("--out", default="data/cubes.zarr", help="the zarr store to write")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--shard-size", type=int, default=500, help="episodes per shard (multiple of 4)"
+    )
+    parser.add_argument(
+        "--keep-shards", action="store_true", help="keep OUT.shards/ after assembling"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--paths-png",
+        default="auto",
+        help="picture of some demonstrations ('auto': next to the store; '' for none)",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        stats = collect(
+            args.out,
+            args.episodes,
+            seed=args.seed,
+            workers=args.workers,
+            shard_size=args.shard_size,
+            progress=not args.no_progress,
+            keep_shards=args.keep_shards,
+            overwrite=args.overwrite,
+            paths_png=args.paths_png or None,
+        )
+    except (ValueError, FileExistsError, RuntimeError) as exc:
+        print(f"ldmg collect: error: {exc}", file=sys.stderr)
+        return 2
+    counts = stats["label_counts"]
+    total = sum(counts)
+    share = ", ".join(f"{n} {100 * c / total:.2f}%" for n, c in zip("BRGY", counts, strict=True))
+    print(
+        f"{total} episodes, {stats['steps']} steps "
+        f"(mean length {stats['mean_episode_length']:.1f}),"
+        f" labels {share}; first-attempt expert success "
+        f"{100 * stats['first_attempt_success_rate']:.2f}% of {stats['first_attempts']}; "
+        f"{stats['layouts_dropped']} of {stats['layouts_drawn']} layouts dropped; "
+        f"{stats['seconds']:.0f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    p = argparse.ArgumentParser(prog="python -m ldmg.cubes.collect")
+    add_arguments(p)
+    raise SystemExit(main(p.parse_args()))

@@ -1,0 +1,267 @@
+"""The scripted Bezier expert that produces the CubeTouch demonstrations.
+
+Following DynaGuide's collection script: a path from the agent to the target cube's centre,
+either a straight line or (50/50) a quadratic Bezier curve bent by one random waypoint (the
+curve's control point, drawn uniformly in the arena), resampled to ``int(50 L)`` equally
+spaced points where ``L`` is the path length in the action's normalised units (1 unit =
+256 px), one point per control step, then holding the last point; each action gets uniform
+noise of +-0.015 per axis. A demo is kept only if it touches its intended cube at step 8 or
+later.
+
+One addition (documented in ``docs/cubes.md``): a drawn path is checked before it is run, and
+redrawn (coin and waypoint both) when it passes within 15 px of another cube or would reach
+the target before step 8. DynaGuide's script simply drew and ran; with three obstacles in
+the arena about a third of its straight paths would end on the wrong cube.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ldmg.cubes.constants import AGENT_RADIUS, CUBE_MARGIN, CUBE_SIZE, WORLD, px_to_action
+
+__all__ = [
+    "ACTION_NOISE",
+    "MAX_DEMO_STEPS",
+    "MIN_TOUCH_STEP",
+    "BezierExpert",
+    "Demo",
+    "Plan",
+    "box_distance",
+    "run_demo",
+]
+
+ACTION_NOISE = 0.015  # uniform, per action axis, in normalised action units
+POINTS_PER_UNIT = 50  # resampled points per normalised unit of path length
+MIN_TOUCH_STEP = 8  # a demo must touch its cube at this step (1-based) or later
+MAX_DEMO_STEPS = 150  # the collection horizon
+WAYPOINT_PROB = 0.5
+
+# Plan checks (this project's addition, see the module docstring).
+CLEARANCE = 15.0  # px kept between the planned agent disc and any other cube
+PLAN_TOUCH_STEP = MIN_TOUCH_STEP + 1  # planned first contact, one step of margin
+MAX_PLAN_POINTS = MAX_DEMO_STEPS - 20  # leave room for the controller's lag
+MAX_PLAN_TRIES = 100
+_DENSE = 256  # samples of the curve before resampling
+
+
+def box_distance(points: np.ndarray, cube_xy: np.ndarray, cube_angle: np.ndarray) -> np.ndarray:
+    """Distance (px, negative inside) from ``points`` (P, 2) to each cube's square: (P, C)."""
+    d = points[:, None, :] - cube_xy[None, :, :]
+    c, s = np.cos(cube_angle)[None, :], np.sin(cube_angle)[None, :]
+    # Into each cube's frame: R(-angle) d.
+    lx = np.abs(c * d[..., 0] + s * d[..., 1]) - CUBE_SIZE / 2
+    ly = np.abs(-s * d[..., 0] + c * d[..., 1]) - CUBE_SIZE / 2
+    outside = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0))
+    inside = np.minimum(np.maximum(lx, ly), 0.0)
+    return outside + inside
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned path: ``points`` (n, 2) px, one per control step, ``waypoint`` (2,) px or None,
+    ``tries`` the number of draws it took, ``checked`` whether it passed the plan checks
+    (False: every draw failed and this is the last one)."""
+
+    points: np.ndarray
+    waypoint: np.ndarray | None
+    tries: int
+    checked: bool
+
+    @property
+    def actions(self) -> np.ndarray:
+        """The noiseless actions in [-1, 1]."""
+        return px_to_action(self.points)
+
+
+class BezierExpert:
+    """Plans a path to one cube and plays it back with noise. Stateless between demos."""
+
+    def __init__(
+        self,
+        noise: float = ACTION_NOISE,
+        waypoint_prob: float = WAYPOINT_PROB,
+        check_plans: bool = True,
+    ) -> None:
+        self.noise = float(noise)
+        self.waypoint_prob = float(waypoint_prob)
+        self.check_plans = bool(check_plans)
+
+    def draw_path(
+        self, agent_xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One random path: resampled points (n, 2) px and the waypoint or None."""
+        t = np.linspace(0.0, 1.0, _DENSE)[:, None]
+        if rng.random() < self.waypoint_prob:
+            waypoint = rng.uniform(CUBE_MARGIN, WORLD - CUBE_MARGIN, size=2)
+            curve = (1 - t) ** 2 * agent_xy + 2 * (1 - t) * t * waypoint + t**2 * goal_xy
+        else:
+            waypoint = None
+            curve = agent_xy + t * (goal_xy - agent_xy)
+        seg = np.hypot(*np.diff(curve, axis=0).T)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        length = cum[-1]
+        n = max(1, int(POINTS_PER_UNIT * length / (WORLD / 2)))
+        s = length * np.arange(1, n + 1) / n
+        points = np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], -1)
+        return points, waypoint
+
+    def plan_ok(
+        self, points: np.ndarray, cube_xy: np.ndarray, cube_angle: np.ndarray, target: int
+    ) -> bool:
+        """Whether a path reaches ``target`` late enough while keeping clear of the others."""
+        if len(points) > MAX_PLAN_POINTS:
+            return False
+        dist = box_distance(points, cube_xy, cube_angle)
+        hits = np.flatnonzero(dist[:, target] < AGENT_RADIUS)
+        if len(hits) == 0 or hits[0] + 1 < PLAN_TOUCH_STEP:
+            return False
+        others = np.delete(dist[: hits[0] + 1], target, axis=1)
+        return bool(np.all(others >= AGENT_RADIUS + CLEARANCE))
+
+    def plan(self, state: dict[str, np.ndarray], target: int, rng: np.random.Generator) -> Plan:
+        """A path from ``state["agent_pos"]`` to cube ``target``'s centre."""
+        agent_xy = np.asarray(state["agent_pos"], np.float64)
+        cube_xy = np.asarray(state["cube_pos"], np.float64)
+        cube_angle = np.asarray(state["cube_angle"], np.float64)
+        goal = cube_xy[target]
+        tries = MAX_PLAN_TRIES if self.check_plans else 1
+        for k in range(1, tries + 1):
+            points, waypoint = self.draw_path(agent_xy, goal, rng)
+            if not self.check_plans or self.plan_ok(points, cube_xy, cube_angle, target):
+                return Plan(points, waypoint, k, True)
+        return Plan(points, waypoint, tries, False)
+
+    def action(self, plan: Plan, step: int, rng: np.random.Generator) -> np.ndarray:
+        """The noisy action (2,) float32 for control step ``step`` (0-based) of ``plan``."""
+        p = plan.points[min(step, len(plan.points) - 1)]
+        a = px_to_action(p) + rng.uniform(-self.noise, self.noise, size=2)
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+@dataclass
+class Demo:
+    """One played-back demonstration. Per step t (before action t): ``agent_pos`` (T, 2),
+    ``agent_vel`` (T, 2), ``cube_pos`` (T, 4, 2), ``cube_angle`` (T, 4); ``action`` (T, 2)."""
+
+    agent_pos: np.ndarray
+    agent_vel: np.ndarray
+    cube_pos: np.ndarray
+    cube_angle: np.ndarray
+    action: np.ndarray
+    target: int
+    touched_index: int
+    out_of_bounds: bool
+    plan: Plan
+
+    @property
+    def length(self) -> int:
+        return len(self.action)
+
+    @property
+    def success(self) -> bool:
+        return self.touched_index == self.target and self.length >= MIN_TOUCH_STEP
+
+    @property
+    def outcome(self) -> str:
+        """``ok``, ``wrong_cube``, ``too_early``, ``out_of_bounds`` or ``timeout``."""
+        if self.success:
+            return "ok"
+        if self.touched_index >= 0:
+            return "wrong_cube" if self.touched_index != self.target else "too_early"
+        return "out_of_bounds" if self.out_of_bounds else "timeout"
+
+
+def run_demo(
+    env,
+    target: int,
+    rng: np.random.Generator,
+    expert: BezierExpert | None = None,
+    start_state: dict[str, np.ndarray] | None = None,
+    max_steps: int = MAX_DEMO_STEPS,
+) -> Demo:
+    """Play the expert toward cube ``target`` in ``env`` (a :class:`CubeTouchEnv`, unwrapped),
+    from ``start_state`` (set with ``set_full_state``) or from the env's current state."""
+    expert = expert or BezierExpert()
+    if start_state is not None:
+        env.set_full_state(start_state)
+    state = env.get_full_state()
+    plan = expert.plan(state, target, rng)
+    rec: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("agent_pos", "agent_vel", "cube_pos", "cube_angle", "action")
+    }
+    info: dict = {"touched_index": -1, "out_of_bounds": False}
+    for step in range(max_steps):
+        a = expert.action(plan, step, rng)
+        for k, v in state.items():
+            rec[k].append(v)
+        rec["action"].append(a)
+        _, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+        state = env.get_full_state()
+    return Demo(
+        agent_pos=np.asarray(rec["agent_pos"], np.float32),
+        agent_vel=np.asarray(rec["agent_vel"], np.float32),
+        cube_pos=np.asarray(rec["cube_pos"], np.float32),
+        cube_angle=np.asarray(rec["cube_angle"], np.float32),
+        action=np.asarray(rec["action"], np.float32),
+        target=int(target),
+        touched_index=int(info["touched_index"]),
+        out_of_bounds=bool(info["out_of_bounds"]),
+        plan=plan,
+    )
+
+
+def measure(layouts: int = 500, seed: int = 0, check_plans: bool = True) -> dict[str, float | int]:
+    """The expert's first-attempt outcomes on ``layouts`` draws of the ``random`` layout, one
+    attempt toward each of the four cubes per layout (as the collection's first attempts)."""
+    from collections import Counter
+
+    from ldmg.cubes.env import CubeTouchEnv
+    from ldmg.cubes.layouts import LAYOUTS
+
+    env = CubeTouchEnv(max_episode_steps=MAX_DEMO_STEPS)
+    expert = BezierExpert(check_plans=check_plans)
+    rng = np.random.default_rng(seed)
+    outcomes: Counter[str] = Counter()
+    lengths = []
+    for _ in range(layouts):
+        agent, cubes, angles = LAYOUTS["random"].sample(rng)
+        start = {
+            "agent_pos": agent,
+            "agent_vel": np.zeros(2),
+            "cube_pos": cubes,
+            "cube_angle": angles,
+        }
+        for target in range(4):
+            demo = run_demo(env, target, rng, expert, start_state=start)
+            outcomes[demo.outcome] += 1
+            if demo.success:
+                lengths.append(demo.length)
+    n = sum(outcomes.values())
+    return {
+        "attempts": n,
+        "success_rate": outcomes["ok"] / n,
+        "mean_kept_length": float(np.mean(lengths)) if lengths else 0.0,
+        **{k: outcomes[k] for k in ("ok", "wrong_cube", "too_early", "out_of_bounds", "timeout")},
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m ldmg.cubes.expert",
+        description="measure the expert's first-attempt success rate on random layouts",
+    )
+    parser.add_argument("--layouts", type=int, default=500, help="layouts (4 demos each)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-checks", action="store_true", help="run DynaGuide's unchecked paths")
+    a = parser.parse_args()
+    result = measure(a.layouts, a.seed, check_plans=not a.no_checks)
+    print(
+        ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in result.items())
+    )

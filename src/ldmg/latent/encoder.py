@@ -1,0 +1,232 @@
+"""The frozen observation encoder phi of the latent-dynamics path (DynaGuide's phi).
+
+Two kinds, one module (:class:`ObservationEncoder`, configured by :class:`EncoderConfig`):
+
+- ``phi="image"``: a small convolutional autoencoder on the scene rendered from the state
+  with :func:`ldmg.cubes.render.render_batch` at ``image_size`` x ``image_size`` (default
+  32: a cube is 2.5 px, the agent disc 2.5 px across, both antialiased). Trained
+  self-supervised (pixel reconstruction, no outcome labels); its bottleneck is the latent.
+- ``phi="state"``: the env's normalised state observation (agent xy, the four cube xy, each
+  (p / 512 - 0.5) 2), the cheap ablation. Nothing is trained.
+
+Either way the latent is *standardised* after fitting: phi(o) = (raw(o) - mean) / scale with
+``mean`` the per-dimension mean and ``scale`` the RMS norm of the centred raw latents over
+the training frames, so that E ||phi(o)||^2 = 1 and two random frames are at squared distance
+about 2 whatever the encoder. ``sigma`` (eq. 1) then has the same meaning for every phi.
+
+``encode_states(states)`` is the entry point everything else uses: full states (``agent_pos``
+(B, 2), ``cube_pos`` (B, 4, 2), ``cube_angle`` (B, 4), px and radians, as
+``CubeTouchEnv.get_full_state`` or ``CubeDataset.full_state`` give) -> phi (B, Z), no grad.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import multiprocessing as mp
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ldmg.models._config import check_choice, check_float, check_int
+
+PHIS = ("image", "state")
+STATE_DIM = 10  # agent xy + four cube xy (the env's state observation)
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """phi: "image" (autoencoder on rendered frames) or "state" (normalised state).
+
+    image_size: render resolution (a power of two, 16..128); latent_dim: Z (must be 10 for
+    "state"); width: channels of the first conv stage (doubling to at most 4 x width);
+    fg_weight: reconstruction weight of non-white pixels relative to the white background
+    (1: plain MSE; the default 4 stresses the agent and the cubes, which cover about 3% of
+    a frame; computed from the image itself, so the objective stays label-free).
+    """
+
+    phi: str = "image"
+    image_size: int = 32
+    latent_dim: int = 32
+    width: int = 16
+    fg_weight: float = 4.0
+
+    def __post_init__(self) -> None:
+        check_choice("phi", self.phi, PHIS)
+        check_int("image_size", self.image_size, 16, 128)
+        if self.image_size & (self.image_size - 1):
+            raise ValueError(f"image_size must be a power of two, got {self.image_size}")
+        check_int("latent_dim", self.latent_dim, 1, 4096)
+        if self.phi == "state" and self.latent_dim != STATE_DIM:
+            raise ValueError(
+                f"latent_dim must be {STATE_DIM} for phi='state' (the state observation), "
+                f"got {self.latent_dim}"
+            )
+        check_int("width", self.width, 4, 512)
+        check_float("fg_weight", self.fg_weight, 1.0, 1000.0)
+
+
+def _add_coords(x: Tensor) -> Tensor:
+    """Append two channels of pixel coordinates in [-1, 1] (CoordConv): positions become
+    easy to read out through the fully connected bottleneck."""
+    b, _, h, w = x.shape
+    ys = torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device)
+    xs = torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.cat([x, gx.expand(b, 1, h, w), gy.expand(b, 1, h, w)], dim=1)
+
+
+def _block(c_in: int, c_out: int, conv: type[nn.Module], **kw) -> nn.Sequential:
+    return nn.Sequential(conv(c_in, c_out, **kw), nn.GroupNorm(min(8, c_out), c_out), nn.Mish())
+
+
+class ConvAutoencoder(nn.Module):
+    """image (B, 3, S, S) in [0, 1] -> latent (B, Z) -> reconstruction logits (B, 3, S, S).
+
+    Strided 4x4 convolutions halve the resolution from S down to 4 x 4 (channels
+    width, 2 width, then 4 width), then one linear layer to Z; the decoder mirrors it with
+    transposed convolutions and a final 3 x 3 convolution to RGB.
+    """
+
+    def __init__(self, image_size: int, latent_dim: int, width: int) -> None:
+        super().__init__()
+        n_down = int(math.log2(image_size // 4))
+        chans = [3 + 2] + [min(width * 2**i, 4 * width) for i in range(n_down)]
+        down = {"kernel_size": 4, "stride": 2, "padding": 1}
+        self.enc = nn.Sequential(
+            *[_block(chans[i], chans[i + 1], nn.Conv2d, **down) for i in range(n_down)]
+        )
+        self.top = (chans[-1], 4, 4)
+        flat = chans[-1] * 16
+        self.to_latent = nn.Linear(flat, latent_dim)
+        self.from_latent = nn.Sequential(nn.Linear(latent_dim, flat), nn.Mish())
+        up = [max(c, width) for c in chans[1:]]  # decoder widths, top down: ..., width
+        dec: list[nn.Module] = [
+            _block(up[i], up[i - 1], nn.ConvTranspose2d, **down) for i in range(n_down - 1, 0, -1)
+        ]
+        dec.append(_block(up[0], width, nn.ConvTranspose2d, **down))
+        dec.append(nn.Conv2d(width, 3, kernel_size=3, padding=1))
+        self.dec = nn.Sequential(*dec)
+
+    def encode(self, image: Tensor) -> Tensor:
+        return self.to_latent(self.enc(_add_coords(image * 2.0 - 1.0)).flatten(1))
+
+    def decode(self, latent: Tensor) -> Tensor:
+        return self.dec(self.from_latent(latent).view(-1, *self.top))
+
+
+def _render_part(args: tuple) -> np.ndarray:
+    from ldmg.cubes.render import render_batch
+
+    agent, cubes, angles, size = args
+    return render_batch(agent, cubes, angles, size).transpose(0, 3, 1, 2)
+
+
+def render_frames(
+    agent_xy: np.ndarray,
+    cube_xy: np.ndarray,
+    cube_angle: np.ndarray,
+    size: int,
+    workers: int = 1,
+) -> np.ndarray:
+    """:func:`ldmg.cubes.render.render_batch` as channel-first uint8 (B, 3, S, S), split over
+    ``workers`` forked processes when there are enough frames (Linux; else serial)."""
+    n = len(agent_xy)
+    if workers <= 1 or n < 256 or "fork" not in mp.get_all_start_methods():
+        return np.ascontiguousarray(_render_part((agent_xy, cube_xy, cube_angle, size)))
+    bounds = np.linspace(0, n, 4 * workers + 1).astype(int)
+    jobs = [
+        (agent_xy[a:b], cube_xy[a:b], cube_angle[a:b], size)
+        for a, b in itertools.pairwise(bounds)
+        if b > a
+    ]
+    with mp.get_context("fork").Pool(workers) as pool:
+        return np.ascontiguousarray(np.concatenate(pool.map(_render_part, jobs)))
+
+
+class ObservationEncoder(nn.Module):
+    """phi, see the module docstring. Inputs by kind: "image" takes (B, 3, S, S) images
+    (uint8 or float in [0, 255]); "state" takes (B, 10) state observations."""
+
+    def __init__(self, config: EncoderConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or EncoderConfig()
+        if config.phi == "image":
+            self.autoencoder = ConvAutoencoder(config.image_size, config.latent_dim, config.width)
+        self.register_buffer("latent_mean", torch.zeros(config.latent_dim))
+        self.register_buffer("latent_scale", torch.ones(()))
+
+    @property
+    def latent_dim(self) -> int:
+        return self.config.latent_dim
+
+    # -- inputs ---------------------------------------------------------------------------
+    def preprocess(self, states: Mapping[str, np.ndarray], workers: int = 1) -> Tensor:
+        """Full states (B, ...) -> this encoder's input: rendered uint8 images (B, 3, S, S)
+        (in ``workers`` processes) or the (B, 10) float32 state observation."""
+        agent = np.asarray(states["agent_pos"], np.float64).reshape(-1, 2)
+        cubes = np.asarray(states["cube_pos"], np.float64).reshape(-1, 4, 2)
+        if self.config.phi == "state":
+            from ldmg.cubes.env import state_obs
+
+            return torch.from_numpy(state_obs(agent, cubes))
+        angles = np.asarray(states["cube_angle"], np.float64).reshape(-1, 4)
+        img = render_frames(agent, cubes, angles, self.config.image_size, workers)
+        return torch.from_numpy(img)
+
+    # -- latents --------------------------------------------------------------------------
+    def raw(self, x: Tensor) -> Tensor:
+        """The unstandardised latent (B, Z)."""
+        if self.config.phi == "state":
+            return x.float()
+        return self.autoencoder.encode(x.float() / 255.0)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """phi(x) (B, Z), standardised."""
+        return (self.raw(x) - self.latent_mean) / self.latent_scale
+
+    @torch.no_grad()
+    def encode_states(
+        self, states: Mapping[str, np.ndarray], batch: int = 2048, workers: int = 1
+    ) -> Tensor:
+        """phi of full states (B, ...) -> (B, Z) float32, no grad (renders for "image")."""
+        n = len(np.asarray(states["agent_pos"]).reshape(-1, 2))
+        out = []
+        for s in range(0, n, batch):
+            part = {k: np.asarray(v)[s : s + batch] for k, v in states.items()}
+            out.append(self(self.preprocess(part, workers)))
+        return torch.cat(out) if out else torch.zeros(0, self.latent_dim)
+
+    @torch.no_grad()
+    def fit_standardizer(self, raw_latents: Tensor) -> dict[str, float]:
+        """Set mean and scale from raw latents (N, Z) of training frames; returns a summary."""
+        z = raw_latents.double()
+        mean = z.mean(0)
+        scale = (z - mean).pow(2).sum(-1).mean().sqrt().clamp_min(1e-8)
+        self.latent_mean.copy_(mean.float())
+        self.latent_scale.copy_(scale.float())
+        return {"frames": len(z), "scale": float(scale)}
+
+    # -- training (image) -----------------------------------------------------------------
+    def reconstruction_loss(self, images: Tensor) -> Tensor:
+        """Weighted MSE of the autoencoder's reconstruction of ``images`` (B, 3, S, S) in
+        [0, 255]; non-white pixels weigh ``fg_weight``."""
+        if self.config.phi != "image":
+            raise ValueError("only phi='image' has a reconstruction loss")
+        x = images.float() / 255.0
+        recon = torch.sigmoid(self.autoencoder.decode(self.autoencoder.encode(x)))
+        err = (recon - x).pow(2)
+        if self.config.fg_weight == 1.0:
+            return err.mean()
+        fg = (x < 0.98).any(dim=1, keepdim=True).to(x.dtype)
+        w = 1.0 + (self.config.fg_weight - 1.0) * fg
+        return (err * w).sum() / (w.sum() * x.shape[1])
+
+    @torch.no_grad()
+    def reconstruct(self, images: Tensor) -> Tensor:
+        """Reconstructions in [0, 1] (B, 3, S, S) of ``images`` in [0, 255]."""
+        x = images.float() / 255.0
+        return torch.sigmoid(self.autoencoder.decode(self.autoencoder.encode(x)))

@@ -1,0 +1,60 @@
+"""Small helpers shared by the typed configs: validation with messages that name the field
+and the allowed range, and JSON round trips of (nested) dataclasses."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from typing import Any, TypeVar
+
+from ldmg.schedule import NoiseScheduleConfig
+
+T = TypeVar("T")
+
+
+def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> None:
+    """Raise ValueError unless ``value`` is an int in [lo, hi] (hi None: unbounded)."""
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    ok = ok and value >= lo and (hi is None or value <= hi)
+    if not ok:
+        rng = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be an integer {rng}, got {value!r}")
+
+
+def check_float(
+    name: str, value: Any, lo: float, hi: float | None = None, lo_open: bool = False
+) -> None:
+    """Raise ValueError unless ``value`` is a real number in [lo, hi] ((lo, hi] if lo_open)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = ok and (value > lo if lo_open else value >= lo) and (hi is None or value <= hi)
+    if not ok:
+        left = "(" if lo_open else "["
+        rng = f"{left}{lo}, {hi}]" if hi is not None else f"{'>' if lo_open else '>='} {lo}"
+        raise ValueError(f"{name} must be a number in {rng}, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+
+
+def to_dict(cfg: Any) -> dict:
+    """A JSON-ready dict of a dataclass (tuples become lists), as ``json.loads`` gives back."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type[T], data: dict) -> T:
+    """Rebuild a config dataclass from ``to_dict`` output; unknown keys raise ValueError."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    kwargs = {}
+    for key, value in data.items():
+        if key == "schedule" and isinstance(value, dict):
+            value = NoiseScheduleConfig(**value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[key] = value
+    return cls(**kwargs)

@@ -1,0 +1,123 @@
+"""Typed training configs, validated at construction (a bad value raises ValueError naming
+the field and the allowed range). Both are saved as JSON next to every checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ldmg.models._config import check_choice, check_float, check_int, from_dict, to_dict
+from ldmg.models.classifier import ClassifierConfig
+from ldmg.models.policy import PolicyConfig
+
+
+@dataclass(frozen=True)
+class _TrainCommon:
+    """Fields shared by both loops.
+
+    data: the CubeTouch zarr store. out: the run directory (checkpoints, metrics.jsonl).
+    steps: optimiser steps; the LR schedule is linear warm-up then cosine decay to 0.
+    val_fraction / split_seed: the held-out share of layouts (``split_by_layout``).
+    max_episodes: use only the first N episodes (quick runs); None uses all.
+    num_threads: torch CPU threads.
+    """
+
+    data: str = "data/cubes.zarr"
+    out: str = "runs/run"
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    seed: int = 0
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    max_episodes: int | None = None
+    log_every: int = 100
+    eval_every: int = 1000
+    checkpoint_every: int = 1000
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    num_threads: int = 1
+    progress: bool = True
+
+    def _validate_common(self) -> None:
+        check_int("steps", self.steps, 1)
+        check_int("batch_size", self.batch_size, 1, 1 << 16)
+        check_float("lr", self.lr, 0.0, 1.0, lo_open=True)
+        check_float("weight_decay", self.weight_decay, 0.0, 1.0)
+        check_int("warmup_steps", self.warmup_steps, 0)
+        check_int("seed", self.seed, 0)
+        check_float("val_fraction", self.val_fraction, 0.0, 0.9, lo_open=True)
+        check_int("split_seed", self.split_seed, 0)
+        if self.max_episodes is not None:
+            check_int("max_episodes", self.max_episodes, 2)
+        check_int("log_every", self.log_every, 1)
+        check_int("eval_every", self.eval_every, 1)
+        check_int("checkpoint_every", self.checkpoint_every, 1)
+        if self.checkpoint_every % self.log_every:
+            raise ValueError(
+                f"checkpoint_every must be a multiple of log_every={self.log_every} (so a "
+                f"resumed run logs the same rows), got {self.checkpoint_every}"
+            )
+        check_choice("use_ema", self.use_ema, (True, False))
+        check_float("ema_power", self.ema_power, 0.0, 10.0, lo_open=True)
+        check_float("ema_max_decay", self.ema_max_decay, 0.0, 1.0)
+        check_int("num_threads", self.num_threads, 1, 256)
+        check_choice("progress", self.progress, (True, False))
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+
+@dataclass(frozen=True)
+class TrainPolicyConfig(_TrainCommon):
+    """The base policy's training run. ``policy`` is the architecture."""
+
+    out: str = "runs/policy"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    val_windows: int = 4096
+
+    def __post_init__(self) -> None:
+        self._validate_common()
+        if not isinstance(self.policy, PolicyConfig):
+            raise ValueError(f"policy must be a PolicyConfig, got {self.policy!r}")
+        check_int("val_windows", self.val_windows, 1)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainPolicyConfig:
+        data = dict(data)
+        data["policy"] = from_dict(PolicyConfig, data.get("policy", {}))
+        return from_dict(cls, data)
+
+
+@dataclass(frozen=True)
+class TrainClassifierConfig(_TrainCommon):
+    """The classifier's training run. The checkpoint kept is the one with the best held-out
+    layout accuracy averaged over the sampler's noise levels ``eval_ks``; training stops
+    early after ``patience`` evaluations without improvement."""
+
+    out: str = "runs/classifier"
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    use_ema: bool = False
+    val_windows: int = 20_000
+    eval_ks: tuple[int, ...] = (0, 10, 20, 30, 40, 50, 60, 70, 80, 90)
+    patience: int = 10
+
+    def __post_init__(self) -> None:
+        self._validate_common()
+        if not isinstance(self.classifier, ClassifierConfig):
+            raise ValueError(f"classifier must be a ClassifierConfig, got {self.classifier!r}")
+        check_int("val_windows", self.val_windows, 1)
+        if not isinstance(self.eval_ks, tuple) or not self.eval_ks:
+            raise ValueError(f"eval_ks must be a non-empty tuple of ints, got {self.eval_ks!r}")
+        top = self.classifier.schedule.num_train_timesteps - 1
+        for i, k in enumerate(self.eval_ks):
+            check_int(f"eval_ks[{i}]", k, 0, top)
+        check_int("patience", self.patience, 1)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainClassifierConfig:
+        data = dict(data)
+        data["classifier"] = from_dict(ClassifierConfig, data.get("classifier", {}))
+        return from_dict(cls, data)

@@ -1,0 +1,241 @@
+"""Look at the trained models: the acceptance numbers and the plots of docs/training.md.
+
+    python -m ldmg.training.report policy [--policy DIR] --runs 200 --out docs/img
+    python -m ldmg.training.report classifier --data data/cubes.zarr --out docs/img \
+        --classifier ce=DIR --classifier softmax_ce=DIR --classifier obs_only=DIR
+
+``policy``: unguided rollouts (plain DDIM, 1 denoiser call per step, and DynaGuide's
+control with M = 4 same-k repeats at s = 0) on ``random`` (touch rate and per-cube shares)
+and ``cube_blockade``; writes ``policy_rollouts.json`` and ``policy_rollouts.png``.
+``classifier``: accuracy, mean confidence and ECE by noise level k on held-out layouts;
+writes ``classifier_by_noise.json``, ``classifier_accuracy_vs_k.png`` and
+``classifier_reliability.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ldmg.cubes.constants import CUBE_NAMES
+from ldmg.models.io import default_policy_path, load_classifier, load_policy
+
+NOISE_KS = (0, 5, 10, 15, 20, 25, 30, 40, 50, 60, 70, 80, 90, 95, 99)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# -- policy -----------------------------------------------------------------------------
+def start_states(layout: str, runs: int, seed: int) -> list[dict]:
+    """The start states ``run_cell`` uses for episodes 0..runs-1 of a cell with ``seed``."""
+    from ldmg.cubes.env import CubeTouchEnv
+    from ldmg.evaluation.rollout import episode_seed
+
+    env = CubeTouchEnv("state", layout)
+    out = []
+    for i in range(runs):
+        env.reset(seed=episode_seed(seed, i))
+        out.append(env.get_full_state())
+    return out
+
+
+def policy_rollouts(policy: Any, runs: int, seed: int, substeps: int) -> dict[str, Any]:
+    from ldmg.evaluation.rollout import EvalSettings, run_cell
+
+    settings = EvalSettings(substeps=substeps, horizon=400)
+    result: dict[str, Any] = {"substeps": substeps, "horizon": 400, "cells": {}}
+    for layout in ("random", "cube_blockade"):
+        t0 = time.perf_counter()
+        res = run_cell(policy, None, layout, "none", runs, seed, settings, record_trajectories=True)
+        d = res.to_dict()
+        d["touch_rate"] = 1.0 - d["rates"]["none"]
+        d["wall_s"] = time.perf_counter() - t0
+        d["trajectories"] = res.trajectories
+        d["outcomes"] = res.outcomes.tolist()
+        result["cells"][layout] = d
+    return result
+
+
+def plot_rollouts(result: dict, seed: int, path: Path, n_random: int = 8) -> None:
+    from ldmg.cubes.show import _arena, _colour, _draw_state
+
+    plt = _plt()
+    cells = result["cells"]
+    fig = plt.figure(figsize=(12, 6.2))
+    grid = fig.add_gridspec(2, 6)
+    # cube_blockade: all rollouts over the nominal layout's draws, coloured by outcome
+    ax = fig.add_subplot(grid[:, :2])
+    blk = cells["cube_blockade"]
+    states = start_states("cube_blockade", len(blk["outcomes"]), seed)
+    for s in states[:12]:
+        _draw_state(ax, s["agent_pos"], s["cube_pos"], s["cube_angle"], alpha=0.08)
+    for traj, o in zip(blk["trajectories"], blk["outcomes"], strict=True):
+        colour = _colour(CUBE_NAMES[o]) if o >= 0 else (0.4, 0.4, 0.4)
+        ax.plot(traj[:, 0], traj[:, 1], color=colour, lw=0.7, alpha=0.6)
+    rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in blk["rates"].items())
+    _arena(ax, f"cube_blockade, {blk['runs']} unguided rollouts\n{rates}")
+    # random: one panel per episode (each has its own layout)
+    rnd = cells["random"]
+    states = start_states("random", n_random, seed)
+    for i in range(n_random):
+        ax = fig.add_subplot(grid[i // 4, 2 + i % 4])
+        s = states[i]
+        _draw_state(ax, s["agent_pos"], s["cube_pos"], s["cube_angle"], alpha=0.9)
+        traj, o = rnd["trajectories"][i], rnd["outcomes"][i]
+        ax.plot(traj[:, 0], traj[:, 1], "k-", lw=1.0)
+        ax.plot(traj[:, 0], traj[:, 1], "k.", ms=1.5)
+        _arena(ax, f"random #{i}: {CUBE_NAMES[o] if o >= 0 else 'none'}")
+    rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in rnd["rates"].items())
+    fig.suptitle(
+        f"Base policy, no guidance (plain DDIM, 10 steps). random layouts over {rnd['runs']} "
+        f"episodes: {rates}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def policy_main(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    policy = load_policy(args.policy or default_policy_path())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"policy": policy.checkpoint, "runs": args.runs, "seed": args.seed}
+    for substeps in args.substeps:
+        res = policy_rollouts(policy, args.runs, args.seed, substeps)
+        if substeps == args.substeps[0]:
+            plot_rollouts(res, args.seed, out / "policy_rollouts.png")
+        for cell in res["cells"].values():
+            cell.pop("trajectories")
+        summary[f"substeps_{substeps}"] = res
+        for layout, cell in res["cells"].items():
+            rates = ", ".join(f"{k} {100 * v:.1f}%" for k, v in cell["rates"].items())
+            print(f"M={substeps} {layout}: touch {100 * cell['touch_rate']:.1f}% | {rates}")
+    (out / "policy_rollouts.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return 0
+
+
+# -- classifier -------------------------------------------------------------------------
+def classifier_main(args: argparse.Namespace) -> int:
+    from ldmg.training.data import fixed_indices, load_split, to_batch
+    from ldmg.training.metrics import metrics_by_noise
+
+    torch.set_num_threads(args.threads)
+    models = {}
+    for spec in args.classifier:
+        name, _, path = spec.partition("=")
+        models[name] = load_classifier(path)
+    first = next(iter(models.values()))
+    tc = first.checkpoint["extra"].get("train_config", {})
+    split = load_split(
+        args.data, tc.get("val_fraction", 0.1), tc.get("split_seed", 0), 2, first.config.horizon
+    )
+    idx = fixed_indices(len(split.val), args.windows, args.seed)
+    val = to_batch(split.val.gather(idx))
+    result: dict[str, Any] = {"windows": len(idx), "split": split.info, "models": {}}
+    for name, clf in models.items():
+        t0 = time.perf_counter()
+        res = metrics_by_noise(clf, val["obs"], val["action"], val["label"], NOISE_KS, args.seed)
+        result["models"][name] = {"checkpoint": clf.checkpoint, "by_k": res}
+        k0, k99 = res[0], res[99]
+        print(
+            f"{name}: acc k=0 {100 * k0['acc']:.1f}% (conf {k0['mean_conf']:.3f}, ECE "
+            f"{k0['ece']:.3f}); k=99 {100 * k99['acc']:.1f}% (conf {k99['mean_conf']:.3f}) "
+            f"[{time.perf_counter() - t0:.1f} s]"
+        )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "classifier_by_noise.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    plot_classifier(result, out)
+    return 0
+
+
+def plot_classifier(result: dict, out: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    styles = {"ce": "C0", "softmax_ce": "C3", "obs_only": "0.4"}
+    for name, m in result["models"].items():
+        ks = sorted(int(k) for k in m["by_k"])
+        acc = [m["by_k"][k]["acc"] for k in ks]
+        conf = [m["by_k"][k]["mean_conf"] for k in ks]
+        c = styles.get(name)
+        ls = "--" if name == "obs_only" else "-"
+        axes[0].plot(ks, acc, ls, color=c, marker="o", ms=3, label=f"{name} accuracy")
+        axes[0].plot(ks, conf, ":", color=c, marker="x", ms=3, label=f"{name} mean confidence")
+        ece = [m["by_k"][k]["ece"] for k in ks]
+        axes[1].plot(ks, ece, ls, color=c, marker="o", ms=3, label=name)
+    axes[0].axhline(0.25, color="0.7", lw=0.8)
+    axes[0].set_xlabel("noise level k (0 clean, 99 pure noise)")
+    axes[0].set_ylabel("held-out layouts")
+    axes[0].set_ylim(0, 1.02)
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(f"Accuracy and confidence vs k ({result['windows']} windows)", fontsize=9)
+    axes[1].set_xlabel("noise level k")
+    axes[1].set_ylabel("ECE (10 bins)")
+    axes[1].legend(fontsize=7)
+    axes[1].set_title("Expected calibration error vs k", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "classifier_accuracy_vs_k.png", dpi=110)
+    plt.close(fig)
+
+    show_ks = (0, 30, 60, 90)
+    names = [n for n in result["models"] if n != "obs_only"]
+    fig, axes = plt.subplots(
+        len(names), len(show_ks), figsize=(11, 2.8 * len(names)), squeeze=False
+    )
+    for r, name in enumerate(names):
+        for c, k in enumerate(show_ks):
+            ax = axes[r, c]
+            rows = [b for b in result["models"][name]["by_k"][k]["reliability"] if b["count"]]
+            mid = [(b["lo"] + b["hi"]) / 2 for b in rows]
+            ax.bar(mid, [b["acc"] for b in rows], width=0.09, color="C0", alpha=0.7)
+            ax.plot([b["conf"] for b in rows], [b["acc"] for b in rows], "k.", ms=4)
+            ax.plot([0, 1], [0, 1], color="0.6", lw=0.8)
+            ax.set_xlim(0, 1)
+            ax.set_ylim(0, 1)
+            ece = result["models"][name]["by_k"][k]["ece"]
+            ax.set_title(f"{name}, k={k}: ECE {ece:.3f}", fontsize=8)
+            ax.set_xlabel("confidence", fontsize=7)
+            ax.set_ylabel("accuracy", fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "classifier_reliability.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ldmg.training.report", description=__doc__)
+    sub = parser.add_subparsers(dest="what", required=True)
+    p = sub.add_parser("policy")
+    p.add_argument("--policy", default=None, help="checkpoint dir (default: the shipped one)")
+    p.add_argument("--runs", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--substeps", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--out", default="docs/img")
+    p.add_argument("--threads", type=int, default=1)
+    c = sub.add_parser("classifier")
+    c.add_argument("--data", default="data/cubes.zarr")
+    c.add_argument("--classifier", action="append", required=True, metavar="NAME=DIR")
+    c.add_argument("--windows", type=int, default=50_000)
+    c.add_argument("--seed", type=int, default=4321)
+    c.add_argument("--out", default="docs/img")
+    c.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    return policy_main(args) if args.what == "policy" else classifier_main(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

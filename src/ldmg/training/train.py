@@ -1,0 +1,101 @@
+"""``train_policy`` and ``train_classifier``: build the model, fit its observation
+normaliser on the training windows, and run the shared loop (:mod:`ldmg.training.loop`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ldmg.models.classifier import NoisyChunkClassifier
+from ldmg.models.policy import DiffusionPolicy
+from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
+from ldmg.training.data import Split, fixed_indices, load_split, obs_range, to_batch
+from ldmg.training.loop import Task, Trainer
+from ldmg.training.metrics import metrics_by_noise
+
+# Seeds of the fixed validation draws (independent of the training seed, so runs with
+# different seeds are scored on the same windows and noise).
+VAL_SEED = 1234
+
+
+def _split(cfg: Any, obs_horizon: int, horizon: int, split: Split | None) -> Split:
+    if split is not None:
+        return split
+    return load_split(
+        cfg.data, cfg.val_fraction, cfg.split_seed, obs_horizon, horizon, cfg.max_episodes
+    )
+
+
+def _val_batch(split: Split, count: int) -> dict[str, torch.Tensor]:
+    return to_batch(split.val.gather(fixed_indices(len(split.val), count, VAL_SEED)))
+
+
+def policy_task(cfg: TrainPolicyConfig, split: Split) -> Task:
+    torch.manual_seed(cfg.seed)
+    model = DiffusionPolicy(cfg.policy)
+    model.obs_normalizer.fit(obs_range(split.train))
+    val = _val_batch(split, cfg.val_windows)
+
+    def step_loss(m: nn.Module, batch: dict, gen: torch.Generator):
+        return m.compute_loss(batch, gen), {}
+
+    @torch.no_grad()
+    def evaluate(m: nn.Module) -> dict[str, float]:
+        gen = torch.Generator().manual_seed(VAL_SEED)
+        total, n = 0.0, len(val["action"])
+        for s in range(0, n, 1024):
+            part = {key: v[s : s + 1024] for key, v in val.items()}
+            total += float(m.compute_loss(part, gen)) * len(part["action"])
+        return {"val_loss": total / n, "score": -total / n}
+
+    return Task(model, cfg.policy, step_loss, evaluate, select="last")
+
+
+def classifier_task(cfg: TrainClassifierConfig, split: Split) -> Task:
+    torch.manual_seed(cfg.seed)
+    model = NoisyChunkClassifier(cfg.classifier)
+    model.obs_normalizer.fit(obs_range(split.train))
+    val = _val_batch(split, cfg.val_windows)
+
+    def step_loss(m: nn.Module, batch: dict, gen: torch.Generator):
+        loss, logits = m.compute_loss(batch, gen)
+        return loss, {"acc": float((logits.argmax(-1) == batch["label"]).float().mean())}
+
+    def evaluate(m: nn.Module) -> dict[str, float]:
+        res = metrics_by_noise(m, val["obs"], val["action"], val["label"], cfg.eval_ks, VAL_SEED)
+        row: dict[str, float] = {}
+        for k, r in res.items():
+            row.update({f"acc_k{k}": r["acc"], f"conf_k{k}": r["mean_conf"], f"ece_k{k}": r["ece"]})
+        row["score"] = float(np.mean([r["acc"] for r in res.values()]))
+        return row
+
+    return Task(model, cfg.classifier, step_loss, evaluate, select="best")
+
+
+@contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def train_policy(cfg: TrainPolicyConfig, split: Split | None = None) -> dict[str, Any]:
+    """Train the base policy; returns the run summary. ``split`` overrides ``cfg.data``."""
+    with _torch_threads(cfg.num_threads):
+        split = _split(cfg, cfg.policy.obs_horizon, cfg.policy.horizon, split)
+        return Trainer(cfg, policy_task(cfg, split), split.train, split.info).run()
+
+
+def train_classifier(cfg: TrainClassifierConfig, split: Split | None = None) -> dict[str, Any]:
+    """Train a classifier; returns the run summary. ``split`` overrides ``cfg.data``."""
+    with _torch_threads(cfg.num_threads):
+        split = _split(cfg, 2, cfg.classifier.horizon, split)
+        return Trainer(cfg, classifier_task(cfg, split), split.train, split.info).run()

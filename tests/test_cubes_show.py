@@ -1,0 +1,32 @@
+"""``ldmg show``: a picture per layout, errors for bad layouts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from ldmg.cubes import show
+from ldmg.cubes.layouts import LAYOUTS
+
+
+@pytest.mark.parametrize("name", sorted(LAYOUTS))
+def test_draw_layout(tmp_path, name):
+    out = tmp_path / f"{name}.png"
+    show.draw_layout(name, out, draws=3, seed=0)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_main(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    show.add_arguments(parser)
+    args = parser.parse_args(
+        ["--layout", "cube_blockade", "--out", str(tmp_path / "l.png"), "--draws", "2"]
+    )
+    assert show.main(args) == 0 and (tmp_path / "l.png").exists()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"agent": {"xy": [100, 100]}, "cubes": {}}))
+    args = parser.parse_args(["--layout", str(bad), "--out", str(tmp_path / "b.png")])
+    assert show.main(args) == 2
+    assert "cubes.blue: missing" in capsys.readouterr().err
