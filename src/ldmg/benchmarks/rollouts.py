@@ -1,0 +1,70 @@
+"""Batched evaluation against one rollout at a time, side by side in one run.
+
+    python -m ldmg.benchmarks.rollouts [--layout cube_blockade --method ldmg --runs 50]
+        [--sequential-runs 10] [--threads 1] [--out results/bench_rollouts.md]
+
+Both modes run the same cell (same layout, method, settings, seed, so the same start
+states); the sequential mode, as DynaGuide's scripts run, calls the policy with a batch
+of one. Reports rollouts per second for each and the speed-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+from pathlib import Path
+
+import torch
+
+from ldmg.evaluation.cli_eval import load_models
+from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--layout", default="cube_blockade")
+    p.add_argument("--method", default="ldmg", choices=METHODS)
+    p.add_argument("--runs", type=int, default=50, help="episodes in the batched run")
+    p.add_argument(
+        "--sequential-runs",
+        type=int,
+        default=10,
+        help="episodes run one at a time (the first of the same cell)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--policy", type=Path, default=None)
+    p.add_argument("--classifier", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    policy, classifier, _ = load_models(a.policy, a.classifier)
+    rows = []
+    seq = a.sequential_runs or a.runs
+    for label, runs, batch in [("batched", a.runs, 0), ("one at a time", seq, 1)]:
+        s = EvalSettings(batch=batch)
+        r = run_cell(policy, classifier, a.layout, a.method, runs, a.seed, s, progress=True)
+        steps = int(r.steps.sum())
+        rows.append((label, runs, r.wall_s, runs / r.wall_s, steps / r.wall_s))
+        print(f"{label}: {runs} rollouts in {r.wall_s:.1f} s", flush=True)
+    speedup = rows[0][3] / rows[1][3]
+    text = [
+        f"{a.layout} / {a.method}, paper settings, seed {a.seed}; torch {torch.__version__}, "
+        f"{a.threads} thread(s), {platform.machine()}",
+        "",
+        "| mode | rollouts | wall (s) | rollouts/s | env steps/s |",
+        "|---|---|---|---|---|",
+        *[f"| {lab} | {n} | {w:.1f} | {rps:.2f} | {sps:.0f} |" for lab, n, w, rps, sps in rows],
+        "",
+        f"Speed-up of batched over one at a time: {speedup:.1f}x (rollouts per second).",
+    ]
+    out = "\n".join(text)
+    print(out)
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(out + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
