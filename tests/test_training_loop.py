@@ -215,3 +215,21 @@ def test_cli_trains_on_a_tiny_store(tmp_path, capsys):
     bad = parser.parse_args(["policy", "--out", str(tmp_path / "p"), "--lr", "-1", *common])
     assert cli.main(bad) == 2
     assert "lr must be" in capsys.readouterr().err
+
+
+def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
+    from ldmg.models import default_classifier_path, default_policy_path
+    from ldmg.models.io import read_config
+    from ldmg.training import cli
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    for what, path in (
+        ("policy", default_policy_path()),
+        ("classifier", default_classifier_path("softmax_ce")),
+    ):
+        args = parser.parse_args([what, "--config", str(path / "config.json")])
+        cfg = cli.build_config(args)
+        assert cfg.to_dict() == read_config(path)["extra"]["train_config"]
+    args = parser.parse_args(["classifier", "--config", str(path / "config.json"), "--steps", "7"])
+    assert cli.build_config(args).steps == 7

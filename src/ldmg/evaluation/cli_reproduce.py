@@ -72,6 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="vary one factor at a time over every method (see the README)",
     )
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -336,4 +337,6 @@ def ablation_table(cells: list[dict], runs: int, wall_s: float) -> str:
 def main(args: argparse.Namespace) -> int:
     if args.runs is not None and args.runs < 1:
         raise SystemExit(f"--runs must be >= 1, got {args.runs}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     return ablation_main(args) if args.ablation else reproduce_main(args)

@@ -55,6 +55,7 @@ def write_safetensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict |
     """Write a safetensors file atomically (temp file + rename)."""
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
+    os.chmod(tmp, 0o644)  # safetensors creates the file private
     os.replace(tmp, path)
 
 

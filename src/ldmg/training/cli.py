@@ -2,7 +2,8 @@
 
 A run directory that already holds a checkpoint is resumed (the config must match);
 ``--resume`` insists on that. ``--config`` starts from a saved training config (a run's
-``config.json``); flags given on the command line override its fields.
+``config.json``, or a checkpoint's, e.g. the shipped ones); flags given on the command line
+override its fields.
 
 Examples::
 
@@ -85,7 +86,12 @@ def _overrides(args: argparse.Namespace, names: list[str]) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace) -> TrainPolicyConfig | TrainClassifierConfig:
     cls = TrainPolicyConfig if args.what == "policy" else TrainClassifierConfig
-    base = cls.from_dict(json.loads(Path(args.config).read_text())) if args.config else cls()
+    base = cls()
+    if args.config:
+        data = json.loads(Path(args.config).read_text())
+        if "kind" in data and "extra" in data:  # a checkpoint's config.json
+            data = data["extra"]["train_config"]
+        base = cls.from_dict(data)
     top = _overrides(args, [*_COMMON, "val_windows", "patience"])
     if args.no_ema:
         top["use_ema"] = False
