@@ -156,3 +156,38 @@ def test_eval_cli_writes_results_and_table(tiny_models, tmp_path, monkeypatch):
     assert res["config"]["settings"]["substeps"] == 1
     table = (tmp_path / "table.md").read_text()
     assert "cube_blockade / diagonal" in table and "LDMG" in table and " / " in table
+
+
+def test_ablation_cells_are_unique_and_skip_redundant_controls(tmp_path):
+    from ldmg.evaluation.cli_reproduce import _ablation_cells, _cell_file, ablation_configs
+
+    cells = _ablation_cells(200)
+    names = [c[0] for c in ablation_configs(200)]
+    assert names[0] == "default" and len(set(names)) == len(names)
+    files = {_cell_file(tmp_path, n, lay, m) for n, _, _, lay, m in cells}
+    assert len(files) == len(cells)
+    # "none" does not depend on s, the negatives or the classifier: run once per repeat mode.
+    nones = {n for n, _, _, _, m in cells if m == "none"}
+    assert nones == {"default", "repeat=renoise"}
+
+
+def test_comparison_text_states_the_measured_order():
+    from ldmg.evaluation.cli_reproduce import comparison_text
+
+    def cell(layout, method, blue):
+        lo, hi = wilson_interval(blue, 50)
+        return {
+            "layout": layout,
+            "method": method,
+            "rates": {"blue": blue / 50},
+            "ci95": {"blue": [lo, hi]},
+        }
+
+    cells = [
+        cell(lay, m, b)
+        for lay in ("cube_blockade", "diagonal")
+        for m, b in [("none", 5), ("additive", 45), ("perp_neg", 20), ("ldmg", 10)]
+    ]
+    text = comparison_text(cells)
+    assert "below Additive with non-overlapping intervals" in text
+    assert "Additive > Perp-Neg > LDMG" in text

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -72,6 +72,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="vary one factor at a time over every method (see the README)",
     )
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument(
+        "--shard",
+        default="0/1",
+        metavar="I/N",
+        help="with --ablation: run every N-th cell starting at I (parallel runs)",
+    )
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -244,8 +250,32 @@ def ablation_configs(runs: int) -> list[tuple[str, EvalSettings, str]]:
     ]
 
 
+def _ablation_cells(runs: int) -> list[tuple[str, EvalSettings, str, str, str]]:
+    """Every (config, settings, classifier variant, layout, method) cell of the ablation."""
+    cells = []
+    for name, settings, variant in ablation_configs(runs):
+        for lay in LAYOUTS:
+            for m in METHODS:
+                # "none" ignores s, the negatives and the classifier: once per repeat mode.
+                if m == "none" and name not in ("default", "repeat=renoise"):
+                    continue
+                cells.append((name, settings, variant, lay, m))
+    return cells
+
+
+def _cell_file(out: Path, name: str, layout: str, method: str) -> Path:
+    slug = name.replace("=", "-").replace("+", "_").replace(".", "p")
+    return out / "cells" / f"{slug}__{layout}__{method}.json"
+
+
 def ablation_main(args: argparse.Namespace) -> int:
+    """Runs the ablation's cells (this process's shard), one JSON file per finished cell,
+    so that a killed run resumes where it stopped and shards can run in parallel; the
+    process that finds every cell done writes results.json and ablation.md."""
     runs = args.runs or 200
+    shard, n_shards = (int(v) for v in args.shard.split("/"))
+    if not 0 <= shard < n_shards:
+        raise SystemExit(f"--shard must be I/N with 0 <= I < N, got {args.shard}")
     policy, classifier, ckpts = load_models(args.policy, args.classifier)
     classifiers = {
         "ce": classifier,
@@ -253,36 +283,44 @@ def ablation_main(args: argparse.Namespace) -> int:
     }
     ckpts["classifier_softmax_ce"] = classifiers["softmax_ce"].checkpoint
     out: Path = args.out / "ablation"
-    cells: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    for name, settings, variant in ablation_configs(runs):
-        for lay in LAYOUTS:
-            for m in METHODS:
-                # "none" ignores s, the negatives and the classifier: run it once per repeat mode.
-                if m == "none" and name not in ("default", "repeat=renoise"):
-                    continue
-                r = run_cell(
-                    policy,
-                    classifiers[variant],
-                    lay,
-                    m,
-                    runs,
-                    args.seed,
-                    settings,
-                    progress=not args.no_progress,
-                )
-                d = r.to_dict()
-                d["config"] = name
-                d["settings"] = settings.to_dict()
-                d["classifier"] = variant
-                cells.append(d)
-                print(
-                    f"{name:>22s} {lay:>14s} {m:>12s}: Blue {100 * d['rates']['blue']:.0f}% "
-                    f"({r.wall_s:.1f} s)",
-                    flush=True,
-                )
-                write_results(out / "results.json", {"partial": True}, cells)
-    wall = time.perf_counter() - t0
+    todo = _ablation_cells(runs)
+    for name, settings, variant, lay, m in todo[shard::n_shards]:
+        path = _cell_file(out, name, lay, m)
+        if path.exists():
+            done = json.loads(path.read_text())
+            if done["runs"] == runs and done["seed"] == args.seed:
+                continue
+        r = run_cell(
+            policy,
+            classifiers[variant],
+            lay,
+            m,
+            runs,
+            args.seed,
+            settings,
+            progress=not args.no_progress,
+        )
+        d = r.to_dict()
+        d.update(
+            config=name,
+            settings=settings.to_dict(),
+            classifier=variant,
+            classifier_sha256=classifiers[variant].checkpoint["sha256"],
+        )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(d, indent=2) + "\n")
+        print(
+            f"{name:>22s} {lay:>14s} {m:>12s}: Blue {100 * d['rates']['blue']:.0f}% "
+            f"({r.wall_s:.1f} s)",
+            flush=True,
+        )
+    paths = [_cell_file(out, name, lay, m) for name, _, _, lay, m in todo]
+    missing = [p for p in paths if not p.exists()]
+    if missing:
+        print(f"{len(paths) - len(missing)} of {len(paths)} cells done; rerun to continue")
+        return 0
+    cells = [json.loads(p.read_text()) for p in paths]
+    wall = sum(c["wall_s"] for c in cells)
     config = {
         "command": "ldmg reproduce --ablation",
         "runs": runs,
@@ -292,7 +330,7 @@ def ablation_main(args: argparse.Namespace) -> int:
         },
         "checkpoints": ckpts,
         "environment": environment_info(),
-        "wall_s": round(wall, 1),
+        "sum_of_cell_wall_s": round(wall, 1),
     }
     write_results(out / "results.json", config, cells)
     (out / "ablation.md").write_text(ablation_table(cells, runs, wall))
@@ -306,7 +344,8 @@ def ablation_table(cells: list[dict], runs: int, wall_s: float) -> str:
         "# Ablation",
         "",
         f"`ldmg reproduce --ablation`: {runs} runs per cell, one factor varied at a time from "
-        f"the defaults; {wall_s / 60:.0f} min. Blue% and Red% with Wilson 95% intervals.",
+        f"the defaults; {wall_s / 60:.0f} min of cell wall time in all. Blue% and Red% with "
+        "Wilson 95% intervals.",
         "",
         "| config | method | "
         + " | ".join(f"Blue% {lay}" for lay in LAYOUTS)
