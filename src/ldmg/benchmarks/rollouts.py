@@ -1,7 +1,7 @@
 """Batched evaluation against one rollout at a time, side by side in one run.
 
     python -m ldmg.benchmarks.rollouts [--layout cube_blockade --method ldmg --runs 50]
-        [--sequential-runs 10] [--threads 1] [--out results/bench_rollouts.md]
+        [--sequential-runs N] [--threads 1] [--out results/bench_rollouts.md]
 
 Both modes run the same cell (same layout, method, settings, seed, so the same start
 states); the sequential mode, as DynaGuide's scripts run, calls the policy with a batch
@@ -28,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--sequential-runs",
         type=int,
-        default=10,
-        help="episodes run one at a time (the first of the same cell)",
+        default=None,
+        help="episodes run one at a time (default: --runs; the first of the same cell)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)

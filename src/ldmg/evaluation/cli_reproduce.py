@@ -315,14 +315,14 @@ def ablation_main(args: argparse.Namespace) -> int:
             flush=True,
         )
     paths = [_cell_file(out, name, lay, m) for name, _, _, lay, m in todo]
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        print(f"{len(paths) - len(missing)} of {len(paths)} cells done; rerun to continue")
-        return 0
-    cells = [json.loads(p.read_text()) for p in paths]
+    cells = [json.loads(p.read_text()) for p in paths if p.exists()]
+    complete = len(cells) == len(paths)
     wall = sum(c["wall_s"] for c in cells)
     config = {
         "command": "ldmg reproduce --ablation",
+        "complete": complete,
+        "cells_done": len(cells),
+        "cells_total": len(paths),
         "runs": runs,
         "seed": args.seed,
         "configs": {
@@ -333,8 +333,14 @@ def ablation_main(args: argparse.Namespace) -> int:
         "sum_of_cell_wall_s": round(wall, 1),
     }
     write_results(out / "results.json", config, cells)
-    (out / "ablation.md").write_text(ablation_table(cells, runs, wall))
-    print((out / "ablation.md").read_text())
+    table = ablation_table(cells, runs, wall)
+    if not complete:
+        table = (
+            f"**Partial: {len(cells)} of {len(paths)} cells done** (rerun "
+            "`ldmg reproduce --ablation` to continue).\n\n" + table
+        )
+    (out / "ablation.md").write_text(table)
+    print(table)
     return 0
 
 
