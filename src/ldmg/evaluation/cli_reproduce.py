@@ -240,13 +240,18 @@ def reproduce_main(args: argparse.Namespace) -> int:
 def ablation_configs(runs: int) -> list[tuple[str, EvalSettings, str]]:
     """(name, settings, classifier variant): the defaults, then one factor at a time."""
     base = EvalSettings()
+    renoise = dataclasses.replace(base, repeat="renoise")
     return [
         ("default", base, "ce"),
         ("negatives=mean", dataclasses.replace(base, negatives="mean"), "ce"),
-        ("repeat=renoise", dataclasses.replace(base, repeat="renoise"), "ce"),
+        ("repeat=renoise", renoise, "ce"),
         ("s=0.5", dataclasses.replace(base, scale=0.5), "ce"),
         ("s=2", dataclasses.replace(base, scale=2.0), "ce"),
         ("classifier=softmax_ce", base, "softmax_ce"),
+        # Combinations with the factor that moved the most methods beyond their CI.
+        ("renoise+negatives=mean", dataclasses.replace(renoise, negatives="mean"), "ce"),
+        ("renoise+s=2", dataclasses.replace(renoise, scale=2.0), "ce"),
+        ("renoise+classifier=softmax_ce", renoise, "softmax_ce"),
     ]
 
 
