@@ -73,6 +73,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-figures", action="store_true")
     p.add_argument(
+        "--assemble-only",
+        action="store_true",
+        help="with --ablation: only assemble the finished cells into the table",
+    )
+    p.add_argument(
         "--shard",
         default="0/1",
         metavar="I/N",
@@ -289,7 +294,7 @@ def ablation_main(args: argparse.Namespace) -> int:
     ckpts["classifier_softmax_ce"] = classifiers["softmax_ce"].checkpoint
     out: Path = args.out / "ablation"
     todo = _ablation_cells(runs)
-    for name, settings, variant, lay, m in todo[shard::n_shards]:
+    for name, settings, variant, lay, m in [] if args.assemble_only else todo[shard::n_shards]:
         path = _cell_file(out, name, lay, m)
         if path.exists():
             done = json.loads(path.read_text())
