@@ -1,0 +1,444 @@
+"""The measurement that decides the latent question: every method, classifier mode beside
+the four latent modes (state / image phi x endpoint / path h_theta), on Cube Blockade and
+Diagonal, plus a sigma sweep, with the distribution of cos(f, n_nearest) along rollouts.
+
+    python -m ldmg.latent.study [--runs 200] [--out results/latent] [--threads 1]
+        [--shard I/N] [--assemble-only] [--part main|sigma|all]
+
+Each finished cell is written to ``OUT/cells/<mode>__s<sigma>__<layout>__<method>.json``
+(counts, Wilson intervals, and a summary of the per-denoiser-call diagnostics), so a
+killed run resumes and shards run in parallel; every invocation then assembles what is
+done into ``OUT/results.json``, ``OUT/table.md`` and ``OUT/cos_f_n.png``.
+
+Settings are the paper's (``EvalSettings()``: s = 1, rho = 0.5, M = 4 same-k repeats,
+log-sum-exp negatives) in every mode; only the scorer changes. ``none`` does not call a
+scorer, so it is run once (classifier mode) and shared by every mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ldmg.evaluation.report import METHOD_LABELS, environment_info, write_results
+from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+
+LAYOUTS = ("cube_blockade", "diagonal")
+# mode -> (phi, variant); None is the classifier of Table I.
+MODES: dict[str, tuple[str, str] | None] = {
+    "classifier": None,
+    "state_endpoint": ("state", "endpoint"),
+    "state_path": ("state", "path"),
+    "image_endpoint": ("image", "endpoint"),
+    "image_path": ("image", "path"),
+}
+GUIDED = ("positive", "additive", "perp_neg", "ldmg", "ldmg_inflow")
+SIGMA = 0.1  # the latent scorer's default (see docs/latent.md)
+SWEEP_MODE = "image_endpoint"  # the paper's own formulation
+SWEEP_SIGMAS = (0.03, 0.3, 1.0)  # with SIGMA itself from the main part
+SWEEP_METHODS = ("positive", "additive", "perp_neg", "ldmg")
+HIST_BINS = 40  # over cos in [-1, 1]
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyCell:
+    """One (mode, sigma, layout, method) cell; sigma is ignored by the classifier mode."""
+
+    mode: str
+    sigma: float
+    layout: str
+    method: str
+    part: str = "main"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {tuple(MODES)}, got {self.mode!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma}")
+
+    @property
+    def slug(self) -> str:
+        s = f"{self.sigma:g}".replace(".", "p")
+        return f"{self.mode}__s{s}__{self.layout}__{self.method}"
+
+
+def study_cells(
+    part: str = "all",
+    modes: tuple[str, ...] = tuple(MODES),
+    methods: tuple[str, ...] = ("none", *GUIDED),
+    layouts: tuple[str, ...] = LAYOUTS,
+    sweep_sigmas: tuple[float, ...] = SWEEP_SIGMAS,
+) -> list[StudyCell]:
+    """Every cell of the study's ``part`` ("main", "sigma" or "all"), in run order."""
+    if part not in ("main", "sigma", "all"):
+        raise ValueError(f"part must be main, sigma or all, got {part!r}")
+    cells: list[StudyCell] = []
+    if part in ("main", "all"):
+        for lay in layouts:
+            if "none" in methods:
+                cells.append(StudyCell(modes[0], SIGMA, lay, "none"))
+            for mode in modes:
+                cells += [StudyCell(mode, SIGMA, lay, m) for m in methods if m != "none"]
+    if part in ("sigma", "all") and SWEEP_MODE in modes:
+        for sigma in sweep_sigmas:
+            for lay in layouts:
+                cells += [
+                    StudyCell(SWEEP_MODE, sigma, lay, m, "sigma")
+                    for m in SWEEP_METHODS
+                    if m in methods
+                ]
+    return cells
+
+
+def summarize_diagnostics(diag: dict[str, np.ndarray] | None) -> dict[str, Any] | None:
+    """Per-call diagnostics of a cell -> a small JSON summary.
+
+    Rows are (denoiser call, sample) pairs. The nearest obstacle of a row is the one with the
+    smallest d_j; ``cos_f_n_nearest`` is cos(f, n_j) for it, where n_j = grad d_j / |grad d_j|
+    points away from obstacle j, so a negative cosine means f pushes toward that obstacle.
+    """
+    if not diag:
+        return None
+    dist, cos_fn = np.asarray(diag["dist"]), np.asarray(diag["cos_f_n"])
+    near = np.argmin(dist, axis=1)
+    c = cos_fn[np.arange(len(near)), near]
+    cff = np.asarray(diag["cos_f_fneg"])
+    ratio = np.asarray(diag["fneg_norm"]) / np.maximum(np.asarray(diag["f_norm"]), 1e-30)
+    edges = np.linspace(-1.0, 1.0, HIST_BINS + 1)
+
+    def hist(v: np.ndarray) -> list[int]:
+        v = v[np.isfinite(v)]
+        return np.histogram(np.clip(v, -1, 1), bins=edges)[0].astype(int).tolist()
+
+    def q(v: np.ndarray) -> list[float]:
+        v = v[np.isfinite(v)]
+        return (
+            [round(float(x), 4) for x in np.percentile(v, [10, 25, 50, 75, 90])] if v.size else []
+        )
+
+    fin = np.isfinite(c)
+    return {
+        "rows": len(c),
+        "hist_edges": [-1.0, 1.0, HIST_BINS],
+        "cos_f_n_nearest_hist": hist(c),
+        "cos_f_n_nearest_q": q(c),
+        "toward_nearest_share": float((c[fin] < 0).mean()) if fin.any() else None,
+        "cos_f_fneg_hist": hist(cff),
+        "cos_f_fneg_q": q(cff),
+        "opposed_share": float((cff[np.isfinite(cff)] < -0.5).mean()) if cff.size else None,
+        "fneg_over_f_q": q(ratio),
+    }
+
+
+def _factory(mode: str, sigma: float, cache: dict) -> Any:
+    spec = MODES[mode]
+    if spec is None:
+        return None
+    from ldmg.latent.io import load_latent_models
+    from ldmg.latent.scorer import LatentScorerFactory
+
+    if spec not in cache:
+        cache[spec] = load_latent_models(phi=spec[0], variant=spec[1])
+    enc, dyn = cache[spec]
+    return LatentScorerFactory(enc, dyn, sigma=sigma)
+
+
+def run_study_cell(
+    cell: StudyCell,
+    runs: int,
+    seed: int,
+    policy: Any,
+    classifier: Any,
+    settings: EvalSettings,
+    models: dict,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run one cell with diagnostics; returns its JSON dict."""
+    factory = _factory(cell.mode, cell.sigma, models)
+    r = run_cell(
+        policy,
+        classifier,
+        cell.layout,
+        cell.method,
+        runs,
+        seed,
+        settings,
+        progress=progress,
+        collect_diagnostics=cell.method != "none",
+        scorer_factory=factory,
+    )
+    d = r.to_dict()
+    d.update(
+        mode=cell.mode,
+        sigma=cell.sigma if MODES[cell.mode] is not None else None,
+        part=cell.part,
+        settings=settings.to_dict(),
+        scorer=factory.info if factory is not None else {"kind": "classifier"},
+        diagnostics=summarize_diagnostics(r.diagnostics),
+    )
+    return d
+
+
+def _fmt(c: dict | None, outcome: str = "blue") -> str:
+    if c is None:
+        return "–"
+    lo, hi = (100 * v for v in c["ci95"][outcome])
+    return f"{100 * c['rates'][outcome]:.0f} [{lo:.0f}, {hi:.0f}]"
+
+
+def _median_cos(c: dict | None) -> str:
+    if c is None or not c.get("diagnostics"):
+        return "–"
+    d = c["diagnostics"]
+    return f"{d['cos_f_n_nearest_q'][2]:+.2f} / {100 * d['toward_nearest_share']:.0f}%"
+
+
+def study_tables(cells: list[dict], runs: int) -> str:
+    """The main table (mode x method: Blue% [CI] per layout, and the median cos(f, n_near)
+    with the share of calls where f points toward the nearest obstacle) and the sigma sweep."""
+
+    def find(mode: str | None, sigma: float | None, lay: str, m: str, part: str) -> dict | None:
+        for c in cells:
+            if c["layout"] != lay or c["method"] != m or c.get("part", "main") != part:
+                continue
+            if m == "none" and part == "main":
+                return c
+            if c["mode"] == mode and (sigma is None or np.isclose(c["sigma"], sigma)):
+                return c
+        return None
+
+    lines = [
+        "| mode | method | "
+        + " | ".join(f"Blue% {lay}" for lay in LAYOUTS)
+        + " | "
+        + " | ".join(f"Red% {lay}" for lay in LAYOUTS)
+        + " | "
+        + " | ".join(f"cos(f, n_near) median / toward {lay}" for lay in LAYOUTS)
+        + " |",
+        "|---" * (2 + 3 * len(LAYOUTS)) + "|",
+    ]
+    none_row = [find(None, None, lay, "none", "main") for lay in LAYOUTS]
+    if any(none_row):
+        vals = [_fmt(c) for c in none_row] + [_fmt(c, "red") for c in none_row]
+        lines.append("| (any) | No guidance | " + " | ".join(vals + ["–"] * len(LAYOUTS)) + " |")
+    for mode, spec in MODES.items():
+        sig = None if spec is None else SIGMA
+        for m in GUIDED:
+            row = [find(mode, sig, lay, m, "main") for lay in LAYOUTS]
+            if not any(row):
+                continue
+            vals = [_fmt(c) for c in row] + [_fmt(c, "red") for c in row]
+            vals += [_median_cos(c) for c in row]
+            lines.append(f"| {mode} | {METHOD_LABELS[m]} | " + " | ".join(vals) + " |")
+    out = [
+        f"All methods, {runs} runs per cell, paper settings (s = 1, rho = 0.5, M = 4 same-k "
+        f"repeats, log-sum-exp); latent modes at sigma = {SIGMA:g} (squared distance, eq. 1). "
+        "Blue% and Red% with Wilson 95% intervals. Last columns: median cos(f, n_j) of the "
+        "nearest obstacle over every denoiser call along the rollouts, and the share of calls "
+        "with cos < 0 (f pointing toward that obstacle).",
+        "",
+        *lines,
+    ]
+    sweep = [c for c in cells if c.get("part") == "sigma"]
+    if sweep or any(c.get("mode") == SWEEP_MODE for c in cells):
+        sigmas = sorted({SIGMA, *(c["sigma"] for c in sweep)})
+        head = " | ".join(f"{METHOD_LABELS[m]}" for m in SWEEP_METHODS)
+        out += [
+            "",
+            f"Sigma sweep ({SWEEP_MODE}): Blue% Blockade / Diagonal, {runs} runs per cell.",
+            "",
+            f"| sigma | {head} |",
+            "|---" * (1 + len(SWEEP_METHODS)) + "|",
+        ]
+        for s in sigmas:
+            part = "main" if np.isclose(s, SIGMA) else "sigma"
+            vals = []
+            for m in SWEEP_METHODS:
+                pair = [find(SWEEP_MODE, s, lay, m, part) for lay in LAYOUTS]
+                vals.append(
+                    " / ".join(
+                        "–" if c is None else f"{100 * c['rates']['blue']:.0f}" for c in pair
+                    )
+                )
+            out.append(f"| {s:g} | " + " | ".join(vals) + " |")
+    return "\n".join(out) + "\n"
+
+
+def plot_cos_distribution(cells: list[dict], path: Path, methods: tuple[str, ...] = GUIDED) -> Path:
+    """Density of cos(f, n_nearest) along rollouts: rows = methods, columns = layouts, one
+    line per scorer mode (main part only)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    main = [c for c in cells if c.get("part", "main") == "main" and c.get("diagnostics")]
+    methods = tuple(m for m in methods if any(c["method"] == m for c in main))
+    if not methods:
+        raise ValueError("no cell with diagnostics to plot")
+    edges = np.linspace(-1, 1, HIST_BINS + 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    fig, axes = plt.subplots(
+        len(methods), len(LAYOUTS), figsize=(5 * len(LAYOUTS), 2.3 * len(methods)), squeeze=False
+    )
+    colors = dict(zip(MODES, ("k", "tab:blue", "tab:cyan", "tab:red", "tab:orange"), strict=True))
+    for i, m in enumerate(methods):
+        for j, lay in enumerate(LAYOUTS):
+            ax = axes[i, j]
+            for mode in MODES:
+                c = next(
+                    (
+                        x
+                        for x in main
+                        if x["mode"] == mode and x["layout"] == lay and x["method"] == m
+                    ),
+                    None,
+                )
+                if c is None:
+                    continue
+                h = np.asarray(c["diagnostics"]["cos_f_n_nearest_hist"], float)
+                if h.sum() == 0:
+                    continue
+                ax.step(mid, h / h.sum(), where="mid", color=colors[mode], label=mode, lw=1.3)
+            ax.axvline(0, color="0.6", lw=0.8, ls=":")
+            ax.set_xlim(-1, 1)
+            if i == 0:
+                ax.set_title(lay)
+            if j == 0:
+                ax.set_ylabel(f"{METHOD_LABELS[m]}\nshare of calls")
+            if i == len(methods) - 1:
+                ax.set_xlabel("cos(f, n_j), j = nearest obstacle (< 0: f toward it)")
+    labelled = [ax for ax in axes.flat if ax.get_legend_handles_labels()[0]]
+    if labelled:
+        labelled[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle("Target gradient f against the nearest obstacle's normal, along rollouts")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", type=int, default=200, help="episodes per cell")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results/latent"))
+    p.add_argument("--part", choices=("main", "sigma", "all"), default="all")
+    p.add_argument("--modes", default=",".join(MODES), help="comma-separated scorer modes")
+    p.add_argument("--methods", default=",".join(("none", *GUIDED)))
+    p.add_argument("--layouts", default=",".join(LAYOUTS))
+    p.add_argument("--horizon", type=int, default=400, help="control steps per episode")
+    p.add_argument("--shard", default="0/1", metavar="I/N", help="run every N-th cell from I")
+    p.add_argument("--assemble-only", action="store_true")
+    p.add_argument("--no-figure", action="store_true")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _split(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
+    items = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in items if x not in allowed]
+    if bad or not items:
+        raise SystemExit(f"--{what}: unknown {bad or 'empty'}; choose from {', '.join(allowed)}")
+    return items
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m ldmg.latent.study",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(p)
+    a = p.parse_args(argv)
+    if a.runs < 1:
+        raise SystemExit(f"--runs must be >= 1, got {a.runs}")
+    try:
+        shard, n_shards = (int(v) for v in a.shard.split("/"))
+    except ValueError:
+        raise SystemExit(f"--shard must be I/N, got {a.shard!r}") from None
+    if not 0 <= shard < n_shards:
+        raise SystemExit(f"--shard must be I/N with 0 <= I < N, got {a.shard}")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    modes = _split(a.modes, tuple(MODES), "modes")
+    methods = _split(a.methods, METHODS, "methods")
+    layouts = _split(a.layouts, LAYOUTS, "layouts")
+    settings = EvalSettings(horizon=a.horizon)
+    todo = study_cells(a.part, modes, methods, layouts)
+    cell_dir = a.out / "cells"
+    from ldmg.evaluation.cli_eval import load_models
+
+    policy, classifier, ckpts = load_models(None, None)
+    models: dict = {}
+    t0 = time.perf_counter()
+    for cell in [] if a.assemble_only else todo[shard::n_shards]:
+        path = cell_dir / f"{cell.slug}.json"
+        if path.exists():
+            done = json.loads(path.read_text())
+            if done["runs"] == a.runs and done["seed"] == a.seed:
+                continue
+        d = run_study_cell(
+            cell, a.runs, a.seed, policy, classifier, settings, models, not a.no_progress
+        )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(d, indent=1) + "\n")
+        diag = d["diagnostics"]
+        cos = f", cos(f,n_near) median {diag['cos_f_n_nearest_q'][2]:+.2f}" if diag else ""
+        print(
+            f"{cell.mode:>15s} s={cell.sigma:<5g} {cell.layout:>14s} {cell.method:>12s}: "
+            f"Blue {100 * d['rates']['blue']:.0f}%{cos} ({d['wall_s']:.0f} s)",
+            flush=True,
+        )
+    paths = [cell_dir / f"{c.slug}.json" for c in todo]
+    cells = [json.loads(q.read_text()) for q in paths if q.exists()]
+    cells = [c for c in cells if c["runs"] == a.runs and c["seed"] == a.seed]
+    complete = len(cells) == len(paths)
+    config = {
+        "command": "python -m ldmg.latent.study",
+        "complete": complete,
+        "cells_done": len(cells),
+        "cells_total": len(paths),
+        "runs": a.runs,
+        "seed": a.seed,
+        "settings": settings.to_dict(),
+        "modes": {
+            m: (None if s is None else {"phi": s[0], "variant": s[1]}) for m, s in MODES.items()
+        },
+        "sigma": SIGMA,
+        "sweep": {"mode": SWEEP_MODE, "sigmas": list(SWEEP_SIGMAS), "methods": list(SWEEP_METHODS)},
+        "checkpoints": ckpts,
+        "environment": environment_info(),
+        "sum_of_cell_wall_s": round(sum(c["wall_s"] for c in cells), 1),
+        "this_invocation_s": round(time.perf_counter() - t0, 1),
+    }
+    if not cells:
+        print("no finished cells yet")
+        return 0
+    write_results(a.out / "results.json", config, cells)
+    text = study_tables(cells, a.runs)
+    if not complete:
+        text = f"**Partial: {len(cells)} of {len(paths)} cells done.**\n\n" + text
+    wall = config["sum_of_cell_wall_s"]
+    text = (
+        f"# Latent-dynamics guidance vs the classifier\n\n{text}\n"
+        f"Cell wall time in all: {wall / 60:.0f} min.\n"
+    )
+    (a.out / "table.md").write_text(text)
+    if not a.no_figure and any(c.get("diagnostics") for c in cells):
+        plot_cos_distribution(cells, a.out / "cos_f_n.png")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
