@@ -85,7 +85,7 @@ def study_cells(
     if part in ("main", "all"):
         for lay in layouts:
             if "none" in methods:
-                cells.append(StudyCell(modes[0], SIGMA, lay, "none"))
+                cells.append(StudyCell("classifier", SIGMA, lay, "none"))  # no scorer
             for mode in modes:
                 cells += [StudyCell(mode, SIGMA, lay, m) for m in methods if m != "none"]
     if part in ("sigma", "all") and SWEEP_MODE in modes:
