@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ldmg.models._config import check_choice, check_float, check_int
+from ldmg.models._config import check_choice, check_int, check_noisy_chunk_head
 from ldmg.models.classifier import NoisyChunkClassifier
 from ldmg.models.unet import SinusoidalPosEmb
 from ldmg.schedule import NoiseScheduleConfig
@@ -55,20 +55,9 @@ class DynamicsConfig:
 
     def __post_init__(self) -> None:
         check_int("latent_dim", self.latent_dim, 1, 4096)
-        check_int("action_dim", self.action_dim, 1, 64)
-        check_int("horizon", self.horizon, 1, 1024)
         check_int("n_frames", self.n_frames, 1, 64)
-        check_int("hidden_dim", self.hidden_dim, 1, 8192)
-        check_int("n_layers", self.n_layers, 1, 16)
-        check_int("k_embed_dim", self.k_embed_dim, 4, 1024)
-        if self.k_embed_dim % 2:
-            raise ValueError(f"k_embed_dim must be even, got {self.k_embed_dim}")
-        check_choice("use_k", self.use_k, (True, False))
         check_choice("residual", self.residual, (True, False))
-        check_float("noise_p", self.noise_p, 0.0, 1.0, lo_open=True)
-        check_float("noised_fraction", self.noised_fraction, 0.0, 1.0)
-        if not isinstance(self.schedule, NoiseScheduleConfig):
-            raise ValueError(f"schedule must be a NoiseScheduleConfig, got {self.schedule!r}")
+        check_noisy_chunk_head(self)
 
     @property
     def variant(self) -> str:

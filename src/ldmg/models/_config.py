@@ -58,3 +58,20 @@ def from_dict(cls: type[T], data: dict) -> T:
             value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+def check_noisy_chunk_head(cfg: Any) -> None:
+    """The fields shared by the noise-augmented chunk models (the classifier and h_theta):
+    chunk shape, MLP size, the k embedding and the noise augmentation."""
+    check_int("action_dim", cfg.action_dim, 1, 64)
+    check_int("horizon", cfg.horizon, 1, 1024)
+    check_int("hidden_dim", cfg.hidden_dim, 1, 8192)
+    check_int("n_layers", cfg.n_layers, 1, 16)
+    check_int("k_embed_dim", cfg.k_embed_dim, 4, 1024)
+    if cfg.k_embed_dim % 2:
+        raise ValueError(f"k_embed_dim must be even, got {cfg.k_embed_dim}")
+    check_choice("use_k", cfg.use_k, (True, False))
+    check_float("noise_p", cfg.noise_p, 0.0, 1.0, lo_open=True)
+    check_float("noised_fraction", cfg.noised_fraction, 0.0, 1.0)
+    if not isinstance(cfg.schedule, NoiseScheduleConfig):
+        raise ValueError(f"schedule must be a NoiseScheduleConfig, got {cfg.schedule!r}")

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ldmg.models._config import check_choice, check_float, check_int
+from ldmg.models._config import check_choice, check_int, check_noisy_chunk_head
 from ldmg.models.normalizer import MinMaxNormalizer
 from ldmg.models.unet import SinusoidalPosEmb
 from ldmg.schedule import NoiseScheduleConfig
@@ -56,21 +56,10 @@ class ClassifierConfig:
 
     def __post_init__(self) -> None:
         check_int("obs_dim", self.obs_dim, 1, 4096)
-        check_int("action_dim", self.action_dim, 1, 64)
-        check_int("horizon", self.horizon, 1, 1024)
         check_int("n_classes", self.n_classes, 2, 1024)
-        check_int("hidden_dim", self.hidden_dim, 1, 8192)
-        check_int("n_layers", self.n_layers, 1, 16)
-        check_int("k_embed_dim", self.k_embed_dim, 4, 1024)
-        if self.k_embed_dim % 2:
-            raise ValueError(f"k_embed_dim must be even, got {self.k_embed_dim}")
-        check_choice("use_k", self.use_k, (True, False))
         check_choice("use_chunk", self.use_chunk, (True, False))
         check_choice("loss", self.loss, LOSSES)
-        check_float("noise_p", self.noise_p, 0.0, 1.0, lo_open=True)
-        check_float("noised_fraction", self.noised_fraction, 0.0, 1.0)
-        if not isinstance(self.schedule, NoiseScheduleConfig):
-            raise ValueError(f"schedule must be a NoiseScheduleConfig, got {self.schedule!r}")
+        check_noisy_chunk_head(self)
 
 
 def classification_loss(logits: Tensor, labels: Tensor, loss: str = "ce") -> Tensor:
