@@ -434,7 +434,9 @@ def main(argv: list[str] | None = None) -> int:
         f"Cell wall time in all: {wall / 60:.0f} min.\n"
     )
     (a.out / "table.md").write_text(text)
-    if not a.no_figure and any(c.get("diagnostics") for c in cells):
+    if not a.no_figure and any(
+        c.get("diagnostics") and c.get("part", "main") == "main" for c in cells
+    ):
         plot_cos_distribution(cells, a.out / "cos_f_n.png")
     print(text)
     return 0
