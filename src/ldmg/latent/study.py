@@ -199,7 +199,10 @@ def _median_cos(c: dict | None) -> str:
     if c is None or not c.get("diagnostics"):
         return "–"
     d = c["diagnostics"]
-    return f"{d['cos_f_n_nearest_q'][2]:+.2f} / {100 * d['toward_nearest_share']:.0f}%"
+    return (
+        f"{d['cos_f_n_nearest_q'][2]:+.2f} / {100 * d['toward_nearest_share']:.0f}% / "
+        f"{100 * d['opposed_share']:.0f}%"
+    )
 
 
 def study_tables(cells: list[dict], runs: int) -> str:
@@ -222,7 +225,7 @@ def study_tables(cells: list[dict], runs: int) -> str:
         + " | "
         + " | ".join(f"Red% {lay}" for lay in LAYOUTS)
         + " | "
-        + " | ".join(f"cos(f, n_near) median / toward {lay}" for lay in LAYOUTS)
+        + " | ".join(f"geometry {lay}" for lay in LAYOUTS)
         + " |",
         "|---" * (2 + 3 * len(LAYOUTS)) + "|",
     ]
@@ -242,9 +245,10 @@ def study_tables(cells: list[dict], runs: int) -> str:
     out = [
         f"All methods, {runs} runs per cell, paper settings (s = 1, rho = 0.5, M = 4 same-k "
         f"repeats, log-sum-exp); latent modes at sigma = {SIGMA:g} (squared distance, eq. 1). "
-        "Blue% and Red% with Wilson 95% intervals. Last columns: median cos(f, n_j) of the "
-        "nearest obstacle over every denoiser call along the rollouts, and the share of calls "
-        "with cos < 0 (f pointing toward that obstacle).",
+        "Blue% and Red% with Wilson 95% intervals. Geometry, over every denoiser call along "
+        "the rollouts: the median cos(f, n_j) for the nearest obstacle j, the share of calls "
+        "with that cosine < 0 (f pointing toward the obstacle), and the share with "
+        "cos(f, f-) < -0.5 (attraction and repulsion strongly opposed).",
         "",
         *lines,
     ]
