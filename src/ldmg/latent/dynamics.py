@@ -25,8 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from ldmg.models._config import check_choice, check_int, check_noisy_chunk_head
-from ldmg.models.classifier import NoisyChunkClassifier
-from ldmg.models.unet import SinusoidalPosEmb
+from ldmg.models.classifier import NoisyChunkClassifier, k_embedding, mlp_head
 from ldmg.schedule import NoiseScheduleConfig
 
 
@@ -77,19 +76,10 @@ class LatentDynamics(nn.Module):
         self.config = config = config or DynamicsConfig()
         in_dim = config.latent_dim + config.horizon * config.action_dim
         if config.use_k:
-            self.k_encoder = nn.Sequential(
-                SinusoidalPosEmb(config.k_embed_dim),
-                nn.Linear(config.k_embed_dim, config.k_embed_dim),
-                nn.Mish(),
-            )
+            self.k_encoder = k_embedding(config.k_embed_dim)
             in_dim += config.k_embed_dim
-        layers: list[nn.Module] = []
-        for _ in range(config.n_layers):
-            layers += [nn.Linear(in_dim, config.hidden_dim), nn.LayerNorm(config.hidden_dim)]
-            layers.append(nn.Mish())
-            in_dim = config.hidden_dim
-        layers.append(nn.Linear(in_dim, config.n_frames * config.latent_dim))
-        self.mlp = nn.Sequential(*layers)
+        out_dim = config.n_frames * config.latent_dim
+        self.mlp = mlp_head(in_dim, config.hidden_dim, config.n_layers, out_dim)
         self.noise_scheduler = config.schedule.ddpm()
 
     def frames(self, z_t: Tensor, x: Tensor, k: Tensor) -> Tensor:

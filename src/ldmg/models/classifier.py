@@ -76,6 +76,21 @@ def classification_loss(logits: Tensor, labels: Tensor, loss: str = "ce") -> Ten
     raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
 
 
+def k_embedding(dim: int) -> nn.Sequential:
+    """Noise level k (B,) -> (B, dim): sinusoidal embedding, linear, Mish."""
+    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, dim), nn.Mish())
+
+
+def mlp_head(in_dim: int, hidden_dim: int, n_layers: int, out_dim: int) -> nn.Sequential:
+    """(B, in_dim) -> (B, out_dim): ``n_layers`` x (Linear, LayerNorm, Mish), then Linear."""
+    layers: list[nn.Module] = []
+    for _ in range(n_layers):
+        layers += [nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Mish()]
+        in_dim = hidden_dim
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
 class NoisyChunkClassifier(nn.Module):
     """An MLP on [normalised latest obs, flattened noisy chunk, embedding of k]."""
 
@@ -87,19 +102,9 @@ class NoisyChunkClassifier(nn.Module):
         if config.use_chunk:
             in_dim += config.horizon * config.action_dim
         if config.use_k:
-            self.k_encoder = nn.Sequential(
-                SinusoidalPosEmb(config.k_embed_dim),
-                nn.Linear(config.k_embed_dim, config.k_embed_dim),
-                nn.Mish(),
-            )
+            self.k_encoder = k_embedding(config.k_embed_dim)
             in_dim += config.k_embed_dim
-        layers: list[nn.Module] = []
-        for _ in range(config.n_layers):
-            layers += [nn.Linear(in_dim, config.hidden_dim), nn.LayerNorm(config.hidden_dim)]
-            layers.append(nn.Mish())
-            in_dim = config.hidden_dim
-        layers.append(nn.Linear(in_dim, config.n_classes))
-        self.mlp = nn.Sequential(*layers)
+        self.mlp = mlp_head(in_dim, config.hidden_dim, config.n_layers, config.n_classes)
         self.noise_scheduler = config.schedule.ddpm()
 
     def forward(self, obs: Tensor, action: Tensor, k: Tensor) -> Tensor:
