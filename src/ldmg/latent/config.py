@@ -80,13 +80,7 @@ class TrainDynamicsConfig(_TrainCommon):
         if not isinstance(self.encoder, str) or not self.encoder:
             raise ValueError(f"encoder must be a checkpoint directory, got {self.encoder!r}")
         check_int("stride", self.stride, 1, 64)
-        check_int("val_windows", self.val_windows, 1)
-        if not isinstance(self.eval_ks, tuple) or not self.eval_ks:
-            raise ValueError(f"eval_ks must be a non-empty tuple of ints, got {self.eval_ks!r}")
-        top = self.dynamics.schedule.num_train_timesteps - 1
-        for i, k in enumerate(self.eval_ks):
-            check_int(f"eval_ks[{i}]", k, 0, top)
-        check_int("patience", self.patience, 1)
+        self._validate_selection(self.dynamics.schedule.num_train_timesteps)
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainDynamicsConfig:

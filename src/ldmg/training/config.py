@@ -66,6 +66,16 @@ class _TrainCommon:
         check_int("num_threads", self.num_threads, 1, 256)
         check_choice("progress", self.progress, (True, False))
 
+    def _validate_selection(self, num_train_timesteps: int) -> None:
+        """The held-out selection fields of the noisy-chunk models (classifier, h_theta):
+        ``val_windows``, ``eval_ks`` (noise levels in [0, K - 1]) and ``patience``."""
+        check_int("val_windows", self.val_windows, 1)
+        if not isinstance(self.eval_ks, tuple) or not self.eval_ks:
+            raise ValueError(f"eval_ks must be a non-empty tuple of ints, got {self.eval_ks!r}")
+        for i, k in enumerate(self.eval_ks):
+            check_int(f"eval_ks[{i}]", k, 0, num_train_timesteps - 1)
+        check_int("patience", self.patience, 1)
+
     def to_dict(self) -> dict:
         return to_dict(self)
 
@@ -108,13 +118,7 @@ class TrainClassifierConfig(_TrainCommon):
         self._validate_common()
         if not isinstance(self.classifier, ClassifierConfig):
             raise ValueError(f"classifier must be a ClassifierConfig, got {self.classifier!r}")
-        check_int("val_windows", self.val_windows, 1)
-        if not isinstance(self.eval_ks, tuple) or not self.eval_ks:
-            raise ValueError(f"eval_ks must be a non-empty tuple of ints, got {self.eval_ks!r}")
-        top = self.classifier.schedule.num_train_timesteps - 1
-        for i, k in enumerate(self.eval_ks):
-            check_int(f"eval_ks[{i}]", k, 0, top)
-        check_int("patience", self.patience, 1)
+        self._validate_selection(self.classifier.schedule.num_train_timesteps)
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainClassifierConfig:
