@@ -191,3 +191,11 @@ def test_comparison_text_states_the_measured_order():
     text = comparison_text(cells)
     assert "below Additive with non-overlapping intervals" in text
     assert "Additive > Perp-Neg > LDMG" in text
+
+
+def test_pct_rounds_halves_up_whatever_the_float_error() -> None:
+    from ldmg.evaluation.stats import pct
+
+    # 69/200 = 0.345 is 34.4999... in float, 109/200 = 0.545 is 54.5000...1: both halves
+    assert [pct(c / 200) for c in (69, 109, 1, 0, 200)] == ["35", "55", "1", "0", "100"]
+    assert pct(0.344) == "34" and pct(2 / 3) == "67"

@@ -27,6 +27,7 @@ from ldmg.evaluation.report import (
     write_results,
 )
 from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.evaluation.stats import pct
 from ldmg.models.io import default_classifier_path, load_classifier
 
 LAYOUTS = ("cube_blockade", "diagonal")
@@ -110,7 +111,7 @@ def comparison_text(cells: list[dict], layouts: tuple[str, ...] = LAYOUTS) -> st
             c = blue[m]
             lo, hi = (100 * v for v in c["ci95"]["blue"])
             parts.append(
-                f"{METHOD_LABELS[m]} {100 * c['rates']['blue']:.0f}% [{lo:.0f}, {hi:.0f}] "
+                f"{METHOD_LABELS[m]} {pct(c['rates']['blue'])}% [{lo:.0f}, {hi:.0f}] "
                 f"(paper {PAPER_TABLE1[m]['blue'][li]}%)"
             )
         out.append(f"- **{lay}**, Blue% with Wilson 95% CI: " + "; ".join(parts) + ".")
@@ -131,7 +132,7 @@ def comparison_text(cells: list[dict], layouts: tuple[str, ...] = LAYOUTS) -> st
             f"LDMG {PAPER_TABLE1['ldmg']['blue'][li]}% vs Additive "
             f"{PAPER_TABLE1['additive']['blue'][li]}%. Measured order of Blue%: "
             + " > ".join(METHOD_LABELS[m] for m in order)
-            + f" (paper: LDMG > Perp-Neg > Additive); Perp-Neg {100 * pn['rates']['blue']:.0f}%."
+            + f" (paper: LDMG > Perp-Neg > Additive); Perp-Neg {pct(pn['rates']['blue'])}%."
         )
     return "\n".join(out)
 
@@ -384,7 +385,7 @@ def ablation_table(cells: list[dict], runs: int, wall_s: float) -> str:
                         vals.append("–")
                         continue
                     lo, hi = (100 * v for v in c["ci95"][outcome])
-                    vals.append(f"{100 * c['rates'][outcome]:.0f} [{lo:.0f}, {hi:.0f}]")
+                    vals.append(f"{pct(c['rates'][outcome])} [{lo:.0f}, {hi:.0f}]")
             lines.append(f"| {name} | {METHOD_LABELS[m]} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
 

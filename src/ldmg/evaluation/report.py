@@ -14,6 +14,7 @@ import torch
 import ldmg
 from ldmg.cubes.constants import CUBE_NAMES
 from ldmg.evaluation.rollout import OUTCOMES
+from ldmg.evaluation.stats import pct
 
 METHOD_LABELS = {
     "none": "No guidance",
@@ -85,12 +86,12 @@ def format_table(
                 if c is None:
                     parts.append("–")
                     continue
-                r = 100 * c["rates"][name]
+                r = pct(c["rates"][name])
                 if with_ci:
                     lo, hi = (100 * v for v in c["ci95"][name])
-                    parts.append(f"{r:.0f} [{lo:.0f}, {hi:.0f}]")
+                    parts.append(f"{r} [{lo:.0f}, {hi:.0f}]")
                 else:
-                    parts.append(f"{r:.0f}")
+                    parts.append(r)
             entries.append(" / ".join(parts))
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(entries) + " |")
     return "\n".join(lines)

@@ -21,3 +21,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     lo = 0.0 if successes == 0 else max(0.0, centre - half)
     hi = 1.0 if successes == n else min(1.0, centre + half)
     return lo, hi
+
+
+def pct(rate: float) -> str:
+    """A rate in [0, 1] as a whole percent, halves rounded up (34.5 -> "35"), so that a
+    count over 200 runs rounds the same way whatever its float error."""
+    return str(math.floor(100.0 * rate + 0.5 + 1e-9))

@@ -29,6 +29,7 @@ import torch
 
 from ldmg.evaluation.report import METHOD_LABELS, environment_info, write_results
 from ldmg.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.evaluation.stats import pct
 
 LAYOUTS = ("cube_blockade", "diagonal")
 # mode -> (phi, variant); None is the classifier of Table I.
@@ -192,7 +193,7 @@ def _fmt(c: dict | None, outcome: str = "blue") -> str:
     if c is None:
         return "–"
     lo, hi = (100 * v for v in c["ci95"][outcome])
-    return f"{100 * c['rates'][outcome]:.0f} [{lo:.0f}, {hi:.0f}]"
+    return f"{pct(c['rates'][outcome])} [{lo:.0f}, {hi:.0f}]"
 
 
 def _median_cos(c: dict | None) -> str:
@@ -268,11 +269,7 @@ def study_tables(cells: list[dict], runs: int) -> str:
             vals = []
             for m in SWEEP_METHODS:
                 pair = [find(SWEEP_MODE, s, lay, m, part) for lay in LAYOUTS]
-                vals.append(
-                    " / ".join(
-                        "–" if c is None else f"{100 * c['rates']['blue']:.0f}" for c in pair
-                    )
-                )
+                vals.append(" / ".join("–" if c is None else pct(c["rates"]["blue"]) for c in pair))
             out.append(f"| {s:g} | " + " | ".join(vals) + " |")
     return "\n".join(out) + "\n"
 
