@@ -13,15 +13,6 @@ from ldmg.models.classifier import ClassifierConfig, NoisyChunkClassifier, class
 from ldmg.scorers import ClassifierScorer
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One CPU thread: tiny models run far faster than with oversubscribed cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_ce_is_negative_log_softmax_of_the_logits():
     logits = torch.tensor([[2.0, 0.0, -1.0, 0.5], [0.0, 0.0, 0.0, 0.0]])
     labels = torch.tensor([0, 3])

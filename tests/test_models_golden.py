@@ -66,14 +66,6 @@ EXPECTED_LOGITS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def golden_obs() -> torch.Tensor:
     obs = [
         [state_obs(np.array(a), np.array(c)) for a in hist]

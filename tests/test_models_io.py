@@ -22,15 +22,6 @@ from ldmg.models import (
 from ldmg.models.io import file_sha256
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One CPU thread: tiny models run far faster than with oversubscribed cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_policy_round_trip(tmp_path):
     torch.manual_seed(0)
     cfg = PolicyConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16, n_action_steps=8)

@@ -13,15 +13,6 @@ from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 TINY = {"down_dims": (16, 32), "n_groups": 4, "step_embed_dim": 16}
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One CPU thread: tiny models run far faster than with oversubscribed cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [

@@ -22,15 +22,6 @@ TINY_POLICY = PolicyConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16)
 FAST = {"warmup_steps": 5, "log_every": 10, "progress": False, "lr": 3e-3}
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One CPU thread: tiny models run far faster than with oversubscribed cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _policy_cfg(out, **kw) -> TrainPolicyConfig:
     base = {"steps": 60, "batch_size": 32, "eval_every": 20, "checkpoint_every": 20}
     return TrainPolicyConfig(out=str(out), policy=TINY_POLICY, val_windows=64, **(FAST | base | kw))
