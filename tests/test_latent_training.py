@@ -257,4 +257,40 @@ def test_cli_and_pipeline(store, tmp_path, monkeypatch, capsys):
         "total"
     }
     load_latent_models(shipped / "encoder_state", shipped / "dynamics_state_path")
-    assert (tmp_path / "all" / "cache_state.safetensors").is_file()
+    assert (tmp_path / "all" / "cache_state_all.safetensors").is_file()
+
+
+def test_run_all_uses_the_shipped_per_phi_h_theta_settings(tmp_path, monkeypatch):
+    """``run_all`` trains h_theta as shipped (TRAINING.md): 3 x 256 on 12,000 episodes for
+    the state latent, 4 x 512 on 40,000 for the image latent, one cache per (phi, episodes)."""
+    seen: list[TrainDynamicsConfig] = []
+    monkeypatch.setattr(latent_train, "train_encoder", lambda cfg, workers: None)
+    monkeypatch.setattr(
+        latent_train,
+        "load_encoder",
+        lambda d: argparse.Namespace(latent_dim=10 if "state" in str(d) else 32),
+    )
+    monkeypatch.setattr(latent_train, "train_dynamics", lambda cfg, w: seen.append(cfg) or {})
+    latent_train.run_all("data.zarr", str(tmp_path), progress=False)
+    by_name = {c.out.rsplit("/", 1)[-1]: c for c in seen}
+    assert sorted(by_name) == [
+        "dynamics_image_endpoint",
+        "dynamics_image_path",
+        "dynamics_state_endpoint",
+        "dynamics_state_path",
+    ]
+    image, state = by_name["dynamics_image_path"], by_name["dynamics_state_endpoint"]
+    assert (image.dynamics.hidden_dim, image.dynamics.n_layers) == (512, 4)
+    assert (image.max_episodes, image.dynamics.latent_dim, image.dynamics.n_frames) == (
+        40_000,
+        32,
+        4,
+    )
+    assert (state.dynamics.hidden_dim, state.dynamics.n_layers, state.max_episodes) == (
+        256,
+        3,
+        12_000,
+    )
+    assert image.latent_cache == str(tmp_path / "cache_image_40000.safetensors")
+    assert by_name["dynamics_image_endpoint"].latent_cache == image.latent_cache
+    assert state.latent_cache == str(tmp_path / "cache_state_12000.safetensors")

@@ -293,6 +293,16 @@ def ship(run_model: Path, name: str) -> Path:
     return dest
 
 
+# Per-phi h_theta settings of the shipped models. The image latent needs more capacity and
+# more data than the state latent: at 256 x 3 on 12,000 episodes its held-out outcome
+# accuracy stayed at 0.755 (endpoint), at 512 x 4 on the same data it overfitted (0.770);
+# 512 x 4 on 40,000 episodes is what passed the 80% check (TRAINING.md).
+PHI_DYNAMICS: dict[str, dict[str, Any]] = {
+    "state": {"model": {}, "max_episodes": 12_000},
+    "image": {"model": {"hidden_dim": 512, "n_layers": 4}, "max_episodes": 40_000},
+}
+
+
 def run_all(
     data: str,
     root: str = "runs/latent",
@@ -324,15 +334,24 @@ def run_all(
         latent_dim = load_encoder(enc_dir).latent_dim
         for variant in variants:
             name = f"dynamics_{phi}_{variant}"
-            dyn = DynamicsConfig(latent_dim=latent_dim, n_frames=1 if variant == "endpoint" else 4)
+            preset = PHI_DYNAMICS[phi]
+            dyn = DynamicsConfig(
+                latent_dim=latent_dim,
+                n_frames=1 if variant == "endpoint" else 4,
+                **preset["model"],
+            )
             cfg = TrainDynamicsConfig(
                 out=str(root_p / name),
                 encoder=str(enc_dir),
                 dynamics=dyn,
-                latent_cache=str(root_p / f"cache_{phi}.safetensors"),
+                max_episodes=preset["max_episodes"],
                 **common,
             )
             cfg = dataclasses.replace(cfg, **(dynamics_overrides or {}))
+            if not cfg.latent_cache:  # one cache per (phi, episodes), shared by the variants
+                n_eps = "all" if cfg.max_episodes is None else f"{cfg.max_episodes}"
+                cache = root_p / f"cache_{phi}_{n_eps}.safetensors"
+                cfg = dataclasses.replace(cfg, latent_cache=str(cache))
             t = time.perf_counter()
             s = train_dynamics(cfg, render_workers)
             timing[name] = round(time.perf_counter() - t, 1)
