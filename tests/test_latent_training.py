@@ -294,3 +294,34 @@ def test_run_all_uses_the_shipped_per_phi_h_theta_settings(tmp_path, monkeypatch
     assert image.latent_cache == str(tmp_path / "cache_image_40000.safetensors")
     assert by_name["dynamics_image_endpoint"].latent_cache == image.latent_cache
     assert state.latent_cache == str(tmp_path / "cache_state_12000.safetensors")
+
+
+def test_heldout_report_matches_training_validation(store, state_encoder, tmp_path, capsys):
+    """``ldmg.latent.heldout`` rebuilds the run's held-out windows from the cache: its
+    acc_k0 equals the selected step's, and the position bins partition the windows."""
+    from ldmg.latent import heldout
+
+    out = tmp_path / "d"
+    summary = train_dynamics(_dyn_cfg(out, store, state_encoder, steps=40, max_episodes=32))
+    cache = out / "latents.safetensors"
+    kw = {"val_fraction": 0.25, "val_windows": 200}
+    rep = heldout.evaluate(out / "model", cache, store, 32, **kw)
+    assert rep["metrics"]["acc_k0"] == pytest.approx(summary["best_val"]["acc_k0"])
+    assert rep["held_out"]["layouts"] == summary["data"]["val_layouts"]
+    bins = rep["acc_k0_by_position"]
+    assert len(bins) == 10 and sum(b["n"] for b in bins) == rep["held_out"]["windows"] == 200
+    n_ok = sum(b["acc_k0"] * b["n"] for b in bins if b["n"])
+    assert n_ok / 200 == pytest.approx(rep["metrics"]["acc_k0"])
+    # a split whose held-out episodes the cache lacks, and a cache of another encoder
+    with pytest.raises(ValueError, match="lacks"):
+        heldout.evaluate(out / "model", cache, store, None, **kw)  # all 64 episodes
+    args = ["--dynamics", str(out / "model"), "--latent-cache", str(cache), "--data", store]
+    args += ["--max-episodes", "32", "--val-fraction", "0.25", "--val-windows", "200"]
+    assert heldout.main([*args, "--out", str(tmp_path / "r.json")]) == 0
+    assert "position 0.9-1.0" in capsys.readouterr().out
+    assert json.loads((tmp_path / "r.json").read_text())["metrics"] == rep["metrics"]
+    other = LatentCache.load(cache)
+    other.meta = {**other.meta, "encoder_sha256": "0" * 64}
+    other.save(tmp_path / "other.safetensors")
+    assert heldout.main([*args[:3], str(tmp_path / "other.safetensors"), *args[4:]]) == 2
+    assert "holds latents of encoder" in capsys.readouterr().err

@@ -295,7 +295,7 @@ def ship(run_model: Path, name: str) -> Path:
 
 # Per-phi h_theta settings of the shipped models. The image latent needs more capacity and
 # more data than the state latent: at 256 x 3 on 12,000 episodes its held-out outcome
-# accuracy stayed at 0.755 (endpoint), at 512 x 4 on the same data it overfitted (0.770);
+# accuracy stayed at 0.755 (endpoint), at 512 x 4 on the same data it overfitted (0.769);
 # 512 x 4 on 40,000 episodes is what passed the 80% check (TRAINING.md).
 PHI_DYNAMICS: dict[str, dict[str, Any]] = {
     "state": {"model": {}, "max_episodes": 12_000},

@@ -1,0 +1,167 @@
+"""Held-out validation of a trained h_theta on any latent cache of its encoder.
+
+    python -m ldmg.latent.heldout --dynamics runs/latent/dynamics_image_endpoint/model \\
+        --latent-cache runs/latent/cache_image.safetensors --max-episodes 12000
+
+scores the model on the held-out layouts of the classifier's layout split (the same rule as
+training: ``--val-fraction``, ``--split-seed``, ``--max-episodes``), so models trained on
+different episode counts can be compared on one held-out set: ``acc_k`` and ``mse_k`` as
+:func:`ldmg.latent.train.dynamics_metrics` at each ``--ks`` level, and ``acc_k0`` by the
+window's position in its segment (step / segment length, in tenths), which separates the
+windows whose outcome is still open from those where it is settled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ldmg.cubes.data import CubeDataset
+from ldmg.latent.data import LatentCache, LatentWindows
+from ldmg.latent.dynamics import LatentDynamics
+from ldmg.latent.io import load_dynamics
+from ldmg.latent.train import VAL_SEED, dynamics_metrics, split_episodes
+from ldmg.training.data import fixed_indices
+
+
+def heldout_windows(
+    cache: LatentCache,
+    dataset: CubeDataset,
+    val_episodes: np.ndarray,
+    n_frames: int,
+    horizon: int = 16,
+) -> LatentWindows:
+    """The windows of ``val_episodes`` in ``cache``; raises ValueError naming the first
+    held-out episode the cache lacks."""
+    where = {int(e): p for p, e in enumerate(cache.episodes)}
+    missing = [int(e) for e in val_episodes if int(e) not in where]
+    if missing:
+        raise ValueError(
+            f"the latent cache lacks {len(missing)} of the {len(val_episodes)} held-out "
+            f"episodes (first: {missing[0]}); build it with the same --max-episodes or more"
+        )
+    pos = np.array([where[int(e)] for e in val_episodes], np.int64)
+    return LatentWindows(cache, dataset, pos, horizon=horizon, n_frames=n_frames)
+
+
+@torch.no_grad()
+def accuracy_by_position(
+    model: LatentDynamics, windows: LatentWindows, idx: np.ndarray, bins: int = 10
+) -> list[dict[str, float]]:
+    """Clean-chunk outcome accuracy of ``windows[idx]`` in ``bins`` equal bins of
+    step / segment length; each row: ``lo``, ``hi``, ``n``, ``acc_k0``."""
+    batch = windows.gather(idx)
+    z = torch.from_numpy(batch["obs"])
+    a = torch.from_numpy(np.asarray(batch["action"], np.float32))
+    k = torch.zeros(len(z), dtype=torch.long)
+    pred = torch.cat(
+        [
+            model.frames(z[s : s + 8192], a[s : s + 8192], k[s : s + 8192])
+            for s in range(0, len(z), 8192)
+        ]
+    )
+    cand, present, label = windows.outcome_latents(idx)
+    d = (pred[:, -1:, :] - cand).pow(2).sum(-1).masked_fill(~present, float("inf"))
+    ok = (d.argmin(1) == label).numpy()
+    frac = batch["step"] / windows.cache.lengths[windows._pos[np.asarray(idx)]]
+    which = np.minimum((frac * bins).astype(np.int64), bins - 1)
+    return [
+        {
+            "lo": b / bins,
+            "hi": (b + 1) / bins,
+            "n": int((which == b).sum()),
+            "acc_k0": float(ok[which == b].mean()) if (which == b).any() else float("nan"),
+        }
+        for b in range(bins)
+    ]
+
+
+def evaluate(
+    dynamics: str | Path,
+    latent_cache: str | Path,
+    data: str | Path,
+    max_episodes: int | None,
+    val_fraction: float = 0.1,
+    split_seed: int = 0,
+    val_windows: int = 20_000,
+    ks: tuple[int, ...] = (0, 50, 90),
+) -> dict[str, Any]:
+    """The held-out report of one dynamics checkpoint (see the module docstring)."""
+    model = load_dynamics(dynamics).eval()
+    cache = LatentCache.load(latent_cache)
+    want = model.checkpoint["extra"].get("encoder", {}).get("sha256")
+    have = cache.meta.get("encoder_sha256")
+    if want != have:
+        raise ValueError(
+            f"{latent_cache} holds latents of encoder sha256 {have}, but {dynamics} was "
+            f"trained on encoder {want}"
+        )
+    ds = CubeDataset(data)
+    split = argparse.Namespace(
+        val_fraction=val_fraction, split_seed=split_seed, max_episodes=max_episodes
+    )
+    _, val_eps = split_episodes(split, ds)
+    windows = heldout_windows(
+        cache, ds, val_eps, model.config.n_frames, horizon=model.config.horizon
+    )
+    idx = fixed_indices(len(windows), val_windows, VAL_SEED)
+    layouts = len(np.unique(ds.layout_ids[val_eps]))
+    return {
+        "dynamics": str(dynamics),
+        "latent_cache": str(latent_cache),
+        "held_out": {"episodes": len(val_eps), "layouts": layouts, "windows": len(idx)},
+        "metrics": dynamics_metrics(model, windows, idx, ks, VAL_SEED),
+        "acc_k0_by_position": accuracy_by_position(model, windows, idx),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ldmg.latent.heldout", description=__doc__)
+    p.add_argument("--dynamics", required=True, help="a dynamics checkpoint directory")
+    p.add_argument("--latent-cache", required=True, help="a cache of the same encoder")
+    p.add_argument("--data", default="data/cubes.zarr")
+    p.add_argument("--max-episodes", type=int, default=12_000, help="0: all episodes")
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--val-windows", type=int, default=20_000)
+    p.add_argument("--ks", default="0,50,90", help="noise levels, comma-separated")
+    p.add_argument("--out", type=Path, default=None, help="also write the report as JSON")
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    try:
+        ks = tuple(int(k) for k in a.ks.split(",") if k)
+        report = evaluate(
+            a.dynamics,
+            a.latent_cache,
+            a.data,
+            a.max_episodes or None,
+            a.val_fraction,
+            a.split_seed,
+            a.val_windows,
+            ks,
+        )
+    except (FileNotFoundError, ValueError) as err:
+        print(f"ldmg.latent.heldout: {err}", file=sys.stderr)
+        return 2
+    h, m = report["held_out"], report["metrics"]
+    print(f"{a.dynamics}: {h['windows']} windows of {h['layouts']} held-out layouts")
+    print("  " + "  ".join(f"acc_k{k} {m[f'acc_k{k}']:.4f}" for k in ks))
+    for row in report["acc_k0_by_position"]:
+        print(
+            f"  position {row['lo']:.1f}-{row['hi']:.1f}: acc_k0 {row['acc_k0']:.3f} (n {row['n']})"
+        )
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
