@@ -306,6 +306,10 @@ class LatentWindows:
             "step": step,
         }
 
+    def segment_lengths(self, idx: np.ndarray) -> np.ndarray:
+        """(B,) steps from the start of each window's demonstration to its touch frame."""
+        return self.cache.lengths[self._pos[np.asarray(idx, np.int64)]]
+
     def target_rows(self, idx: np.ndarray) -> np.ndarray:
         """(B, F) cache rows of the target frames (path frames rounded to the stride)."""
         idx = np.asarray(idx, np.int64)

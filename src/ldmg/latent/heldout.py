@@ -69,7 +69,7 @@ def accuracy_by_position(
     cand, present, label = windows.outcome_latents(idx)
     d = (pred[:, -1:, :] - cand).pow(2).sum(-1).masked_fill(~present, float("inf"))
     ok = (d.argmin(1) == label).numpy()
-    frac = batch["step"] / windows.cache.lengths[windows._pos[np.asarray(idx)]]
+    frac = batch["step"] / windows.segment_lengths(idx)
     which = np.minimum((frac * bins).astype(np.int64), bins - 1)
     return [
         {
