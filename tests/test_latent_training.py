@@ -325,3 +325,24 @@ def test_heldout_report_matches_training_validation(store, state_encoder, tmp_pa
     other.save(tmp_path / "other.safetensors")
     assert heldout.main([*args[:3], str(tmp_path / "other.safetensors"), *args[4:]]) == 2
     assert "holds latents of encoder" in capsys.readouterr().err
+
+
+def test_single_dynamics_run_defaults_to_the_phis_shipped_settings(tmp_path):
+    """``python -m ldmg.latent.train dynamics`` on an image encoder trains as shipped
+    (4 x 512, 40,000 episodes) unless told otherwise; explicit flags win."""
+    enc = tmp_path / "enc"
+    enc.mkdir()
+    (enc / "config.json").write_text(json.dumps({"config": {"latent_dim": 32, "phi": "image"}}))
+    parser = argparse.ArgumentParser()
+    latent_train.add_arguments(parser)
+
+    def cfg(*extra):
+        return latent_train.build_config(
+            parser.parse_args(["dynamics", "--encoder", str(enc), *extra])
+        )
+
+    shipped = cfg()
+    assert (shipped.dynamics.hidden_dim, shipped.dynamics.n_layers) == (512, 4)
+    assert shipped.max_episodes == 40_000 and shipped.dynamics.latent_dim == 32
+    mine = cfg("--hidden-dim", "128", "--max-episodes", "500")
+    assert (mine.dynamics.hidden_dim, mine.dynamics.n_layers, mine.max_episodes) == (128, 4, 500)

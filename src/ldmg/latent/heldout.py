@@ -26,7 +26,13 @@ from ldmg.cubes.data import CubeDataset
 from ldmg.latent.data import LatentCache, LatentWindows
 from ldmg.latent.dynamics import LatentDynamics
 from ldmg.latent.io import load_dynamics
-from ldmg.latent.train import VAL_SEED, dynamics_metrics, split_episodes
+from ldmg.latent.train import (
+    VAL_SEED,
+    dynamics_metrics,
+    outcome_hits,
+    predict_frames,
+    split_episodes,
+)
 from ldmg.training.data import fixed_indices
 
 
@@ -59,16 +65,8 @@ def accuracy_by_position(
     batch = windows.gather(idx)
     z = torch.from_numpy(batch["obs"])
     a = torch.from_numpy(np.asarray(batch["action"], np.float32))
-    k = torch.zeros(len(z), dtype=torch.long)
-    pred = torch.cat(
-        [
-            model.frames(z[s : s + 8192], a[s : s + 8192], k[s : s + 8192])
-            for s in range(0, len(z), 8192)
-        ]
-    )
-    cand, present, label = windows.outcome_latents(idx)
-    d = (pred[:, -1:, :] - cand).pow(2).sum(-1).masked_fill(~present, float("inf"))
-    ok = (d.argmin(1) == label).numpy()
+    pred = predict_frames(model, z, a, torch.zeros(len(z), dtype=torch.long))
+    ok = outcome_hits(pred, *windows.outcome_latents(idx)).numpy()
     frac = batch["step"] / windows.segment_lengths(idx)
     which = np.minimum((frac * bins).astype(np.int64), bins - 1)
     return [

@@ -156,6 +156,24 @@ def train_encoder(cfg: TrainEncoderConfig, render_workers: int = 1) -> dict[str,
 # ----------------------------------------------------------------------------- h_theta
 
 
+def predict_frames(model: LatentDynamics, z: torch.Tensor, x: torch.Tensor, k: torch.Tensor):
+    """h_theta's (B, F, Z) prediction for (B, Z) latents, (B, T_h, 2) chunks and (B,) noise
+    levels, in batches of 8192."""
+    parts = range(0, len(z), 8192)
+    return torch.cat(
+        [model.frames(z[s : s + 8192], x[s : s + 8192], k[s : s + 8192]) for s in parts]
+    )
+
+
+def outcome_hits(
+    pred: torch.Tensor, cand: torch.Tensor, present: torch.Tensor, label: torch.Tensor
+) -> torch.Tensor:
+    """(B,) bool: the predicted final latent ``pred[:, -1]`` is nearest (squared distance) to
+    the own outcome's touch latent among the (B, 4, Z) candidates ``cand`` present."""
+    d = (pred[:, -1:, :] - cand).pow(2).sum(-1).masked_fill(~present, float("inf"))
+    return d.argmin(1) == label
+
+
 @torch.no_grad()
 def dynamics_metrics(
     model: LatentDynamics, val: LatentWindows, idx: np.ndarray, ks: tuple[int, ...], seed: int
@@ -175,13 +193,9 @@ def dynamics_metrics(
         x = a
         if k > 0:
             x = model.noise_scheduler.add_noise(a, torch.randn(a.shape, generator=gen), kk)
-        parts = range(0, len(z), 8192)
-        pred = torch.cat(
-            [model.frames(z[s : s + 8192], x[s : s + 8192], kk[s : s + 8192]) for s in parts]
-        )
-        d = (pred[:, -1:, :] - cand).pow(2).sum(-1).masked_fill(~present, float("inf"))
+        pred = predict_frames(model, z, x, kk)
         row[f"mse_k{k}"] = float((pred - target).pow(2).sum(-1).mean())
-        row[f"acc_k{k}"] = float((d.argmin(1) == label).float().mean())
+        row[f"acc_k{k}"] = float(outcome_hits(pred, cand, present, label).float().mean())
     row["score"] = float(np.mean([row[f"acc_k{k}"] for k in ks]))
     return row
 
@@ -449,6 +463,10 @@ def build_config(args: argparse.Namespace) -> TrainEncoderConfig | TrainDynamics
     if (Path(enc) / "config.json").is_file():
         enc_cfg = read_config(enc)["config"]
         model["latent_dim"], phi = enc_cfg["latent_dim"], enc_cfg["phi"]
+    if not args.config:  # the shipped settings of this phi unless given
+        model = {**PHI_DYNAMICS[phi]["model"], **model}
+        if args.max_episodes is None:
+            top["max_episodes"] = PHI_DYNAMICS[phi]["max_episodes"]
     if model:
         top["dynamics"] = dataclasses.replace(base.dynamics, **model)
     cfg = dataclasses.replace(base, **top)
