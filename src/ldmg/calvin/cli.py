@@ -1,0 +1,39 @@
+"""``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect`` for now; the
+base policy, the dynamics model and the evaluation come later)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ldmg.harness.cli import CliError
+
+__all__ = ["SUBCOMMANDS", "main", "parse"]
+
+# name -> (module, help); each module has ``parse(argv, prog)`` and ``main(config)``
+SUBCOMMANDS = {"collect": ("ldmg.calvin.collect", "scripted play data into a zarr store")}
+
+
+def _usage(prog: str) -> str:
+    lines = [f"usage: {prog} {{{','.join(SUBCOMMANDS)}}} ..."]
+    lines += [f"  {name:10s} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
+    return "\n".join(lines)
+
+
+def parse(argv: list[str], prog: str = "ldmg calvin") -> tuple[str, Any]:
+    """The subcommand named by ``argv[0]`` and its parsed config."""
+    import importlib
+
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage(prog))
+        raise SystemExit(0)
+    if argv[0] not in SUBCOMMANDS:
+        raise CliError(f"unknown subcommand {argv[0]!r}; expected one of {sorted(SUBCOMMANDS)}")
+    module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
+    return argv[0], module.parse(argv[1:], f"{prog} {argv[0]}")
+
+
+def main(parsed: tuple[str, Any]) -> int:
+    import importlib
+
+    name, config = parsed
+    return int(importlib.import_module(SUBCOMMANDS[name][0]).main(config) or 0)
