@@ -1,6 +1,6 @@
 """``ldmg calvin collect``: scripted play data on CALVIN's table D into a zarr store.
 
-Kept episode ``i`` of a shard is attempted with skill ``SKILLS[i mod 7]`` (see
+Kept episode ``i`` of the run is attempted with skill ``SKILLS[i mod 7]`` (see
 :mod:`ldmg.calvin.skills`), from a scene drawn for that skill and the initial arm joints
 plus Gaussian jitter, with action noise; an attempt that completes no task within
 ``max_steps`` is retried (at most ``MAX_TRIES`` times, then the slot is skipped). A kept
@@ -100,11 +100,13 @@ def collect_shard(
     max_steps: int = 120,
     source: str = "primitives",
     data_dir: str | None = None,
+    first_episode: int = 0,
 ) -> dict[str, np.ndarray]:
     """One shard of ``n_episodes`` kept demonstrations (see the module doc): per-step
     ``robot_obs``, ``scene_obs``, ``action``; per-episode ``length``, ``label``, ``skill``,
     ``success``, ``start_scene``; ``attempts`` (7, len(OUTCOMES)) counts every attempt's
-    outcome per skill; ``cpu_seconds`` this process's CPU time for the shard."""
+    outcome per skill; ``cpu_seconds`` this process's CPU time for the shard. The shard's
+    episodes are the run's ``first_episode ..`` (which fixes their skills)."""
     from ldmg.calvin.env import CalvinTableEnv
 
     t0 = time.process_time()
@@ -113,7 +115,7 @@ def collect_shard(
     attempts = np.zeros((len(SKILLS), len(OUTCOMES)), np.int64)
     kept = []
     for i in range(n_episodes):
-        k = i % len(SKILLS)
+        k = (first_episode + i) % len(SKILLS)
         for _ in range(MAX_TRIES):
             scene = sample_scene(SKILLS[k], rng)
             joints = np.asarray(INITIAL_JOINTS) + joint_jitter * rng.standard_normal(7)
@@ -149,7 +151,11 @@ def _stats(parts: list[dict[str, np.ndarray]]) -> dict[str, Any]:
         row = attempts[k]
         n = int(row.sum())
         # the skill's own task: press_button's depends on the LED, so count both LED tasks
-        own = ("turn_on_led", "turn_off_led") if name == "press_button" else (expected_task(name, np.zeros(6)),)
+        own = (
+            ("turn_on_led", "turn_off_led")
+            if name == "press_button"
+            else (expected_task(name, np.zeros(6)),)
+        )
         ok = int(sum(row[OUTCOMES.index(t)] for t in own))
         per_skill[name] = {
             "attempts": n,
@@ -184,11 +190,23 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             print(f"{out} is already complete for these arguments; nothing to do")
             return {**attrs["stats"], "seconds": 0.0}
         if not cfg.overwrite:
-            raise FileExistsError(f"{out} exists and was made with other arguments; pass --overwrite")
+            raise FileExistsError(
+                f"{out} exists and was made with other arguments; pass --overwrite"
+            )
     full, rest = divmod(cfg.episodes, cfg.shard_size)
     sizes = [cfg.shard_size] * full + ([rest] if rest else [])
     args = [
-        (cfg.seed, s, n, cfg.noise, cfg.joint_jitter, cfg.max_steps, cfg.source, cfg.data_dir)
+        (
+            cfg.seed,
+            s,
+            n,
+            cfg.noise,
+            cfg.joint_jitter,
+            cfg.max_steps,
+            cfg.source,
+            cfg.data_dir,
+            s * cfg.shard_size,
+        )
         for s, n in enumerate(sizes)
     ]
     shard_dir = out.with_name(out.name + ".shards")
@@ -206,8 +224,16 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         out,
         {k: np.concatenate([p[k] for p in parts]) for k in ("robot_obs", "scene_obs", "action")},
         ends,
-        meta={k: np.concatenate([p[k] for p in parts]) for k in ("label", "skill", "success", "start_scene")},
-        attrs={"params": params, "outcomes": list(OUTCOMES), "skills": list(SKILLS), "stats": stats},
+        meta={
+            k: np.concatenate([p[k] for p in parts])
+            for k in ("label", "skill", "success", "start_scene")
+        },
+        attrs={
+            "params": params,
+            "outcomes": list(OUTCOMES),
+            "skills": list(SKILLS),
+            "stats": stats,
+        },
     )
     if not cfg.keep_shards:
         shutil.rmtree(shard_dir)
@@ -226,10 +252,14 @@ def main(cfg: CollectConfig) -> int:
         print(f"ldmg calvin collect: error: {exc}", file=sys.stderr)
         return 2
     shares = ", ".join(
-        f"{k} {100 * v / max(1, stats['episodes']):.1f}%" for k, v in stats["label_counts"].items() if v
+        f"{k} {100 * v / max(1, stats['episodes']):.1f}%"
+        for k, v in stats["label_counts"].items()
+        if v
     )
     rates = ", ".join(
-        f"{k} {100 * v['success_rate']:.0f}%" for k, v in stats["per_skill"].items() if v["attempts"]
+        f"{k} {100 * v['success_rate']:.0f}%"
+        for k, v in stats["per_skill"].items()
+        if v["attempts"]
     )
     print(
         f"{stats['episodes']} episodes, {stats['steps']} steps (mean length "

@@ -23,7 +23,7 @@ the lightbulb follows the switch, the LED is taken as given) and ``horizon``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -46,7 +46,11 @@ __all__ = ["ACTION_SCALE", "CalvinTableEnv", "EnvConfig", "initial_scene_obs"]
 ACTION_SCALE = (0.02, 0.05)  # m and rad per unit action
 PHYSICS_HZ = 240
 CONTROL_HZ = 30
-STATIC_CAMERA = {"eye": (2.871459, -2.166602, 2.555160), "target": (-0.026242, -0.030233, 0.392752), "fov": 10.0}
+STATIC_CAMERA = {
+    "eye": (2.871459, -2.166602, 2.555160),
+    "target": (-0.026242, -0.030233, 0.392752),
+    "fov": 10.0,
+}
 
 
 def _mid(name: str) -> float:
@@ -96,9 +100,11 @@ class CalvinTableEnv(gym.Env):
     """CALVIN's table D (see the module doc). ``render_mode`` "rgb_array" renders the static
     camera with the TinyRenderer: (render_size, render_size, 3) uint8."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **kwargs: Any):
+    def __init__(
+        self, config: EnvConfig | None = None, render_mode: str | None = None, **kwargs: Any
+    ):
         import pybullet as p
 
         self.config = config if config is not None else EnvConfig(**kwargs)
@@ -133,7 +139,11 @@ class CalvinTableEnv(gym.Env):
     # ------------------------------------------------------------------ state
 
     def _joint(self, name: str) -> float:
-        return float(self._p.getJointState(self.scene.table, self.scene.joints[name], physicsClientId=self._cid)[0])
+        return float(
+            self._p.getJointState(
+                self.scene.table, self.scene.joints[name], physicsClientId=self._cid
+            )[0]
+        )
 
     def scene_obs(self) -> np.ndarray:
         """(6,) door, drawer, button, switch, lightbulb, LED."""
@@ -142,7 +152,12 @@ class CalvinTableEnv(gym.Env):
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) and Euler angles (3,) in the world frame."""
         p = self._p
-        s = p.getLinkState(self.scene.robot, self.scene.tcp, computeForwardKinematics=True, physicsClientId=self._cid)
+        s = p.getLinkState(
+            self.scene.robot,
+            self.scene.tcp,
+            computeForwardKinematics=True,
+            physicsClientId=self._cid,
+        )
         return np.asarray(s[4]), np.asarray(p.getEulerFromQuaternion(s[5]))
 
     def robot_obs(self) -> np.ndarray:
@@ -161,9 +176,30 @@ class CalvinTableEnv(gym.Env):
     def _hold_articulations(self) -> None:
         p, sc, cid = self._p, self.scene, self._cid
         for name in ("base__slide", "base__drawer"):
-            p.setJointMotorControl2(sc.table, sc.joints[name], p.VELOCITY_CONTROL, targetVelocity=0, force=self.config.slide_friction, physicsClientId=cid)
-        p.setJointMotorControl2(sc.table, sc.joints["base__button"], p.POSITION_CONTROL, targetPosition=0.0, force=4.0, physicsClientId=cid)
-        p.setJointMotorControl2(sc.table, sc.joints["base__switch"], p.VELOCITY_CONTROL, targetVelocity=0, force=4.0, physicsClientId=cid)
+            p.setJointMotorControl2(
+                sc.table,
+                sc.joints[name],
+                p.VELOCITY_CONTROL,
+                targetVelocity=0,
+                force=self.config.slide_friction,
+                physicsClientId=cid,
+            )
+        p.setJointMotorControl2(
+            sc.table,
+            sc.joints["base__button"],
+            p.POSITION_CONTROL,
+            targetPosition=0.0,
+            force=4.0,
+            physicsClientId=cid,
+        )
+        p.setJointMotorControl2(
+            sc.table,
+            sc.joints["base__switch"],
+            p.VELOCITY_CONTROL,
+            targetVelocity=0,
+            force=4.0,
+            physicsClientId=cid,
+        )
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
@@ -177,16 +213,27 @@ class CalvinTableEnv(gym.Env):
             raise ValueError(f"options['scene_obs']: expected shape (6,), got {scene.shape}")
         for name, q in zip(ARTICULATIONS, scene[:4], strict=True):
             lo, hi = JOINT_RANGES[name]
-            p.resetJointState(sc.table, sc.joints[name], float(np.clip(q, lo, hi)), 0.0, physicsClientId=cid)
+            p.resetJointState(
+                sc.table, sc.joints[name], float(np.clip(q, lo, hi)), 0.0, physicsClientId=cid
+            )
         for j, q in zip(sc.arm, joints, strict=True):
             p.resetJointState(sc.robot, j, float(q), 0.0, physicsClientId=cid)
         for f in sc.fingers:
             p.resetJointState(sc.robot, f, GRIPPER_OPEN, 0.0, physicsClientId=cid)
-        self._lights = np.array([float(self._joint("base__switch") > _mid("base__switch")), float(scene[5] > 0.5)])
+        self._lights = np.array(
+            [float(self._joint("base__switch") > _mid("base__switch")), float(scene[5] > 0.5)]
+        )
         self._button_down = self._joint("base__button") > _mid("base__button")
         self._gripper_action = 1.0
         self._hold_articulations()
-        p.setJointMotorControlArray(sc.robot, list(sc.arm), p.POSITION_CONTROL, targetPositions=list(joints), forces=[MAX_JOINT_FORCE] * 7, physicsClientId=cid)
+        p.setJointMotorControlArray(
+            sc.robot,
+            list(sc.arm),
+            p.POSITION_CONTROL,
+            targetPositions=list(joints),
+            forces=[MAX_JOINT_FORCE] * 7,
+            physicsClientId=cid,
+        )
         self._set_gripper(1.0)
         self._update_lights()
         self._start = self.scene_obs()
@@ -198,7 +245,14 @@ class CalvinTableEnv(gym.Env):
         p, sc = self._p, self.scene
         target = GRIPPER_OPEN if action > 0 else 0.0
         for f in sc.fingers:
-            p.setJointMotorControl2(sc.robot, f, p.POSITION_CONTROL, targetPosition=target, force=self.config.gripper_force, physicsClientId=self._cid)
+            p.setJointMotorControl2(
+                sc.robot,
+                f,
+                p.POSITION_CONTROL,
+                targetPosition=target,
+                force=self.config.gripper_force,
+                physicsClientId=self._cid,
+            )
 
     def _update_lights(self) -> None:
         down = self._joint("base__button") > _mid("base__button")
@@ -214,8 +268,12 @@ class CalvinTableEnv(gym.Env):
         p, sc = self._p, self.scene
         bulb = (1.0, 0.9, 0.1, 1.0) if self._lights[0] else (0.9, 0.9, 0.9, 1.0)
         led = (0.1, 0.9, 0.1, 1.0) if self._lights[1] else (0.9, 0.9, 0.9, 1.0)
-        p.changeVisualShape(sc.table, sc.links["light_link"], rgbaColor=bulb, physicsClientId=self._cid)
-        p.changeVisualShape(sc.table, sc.links["led_link"], rgbaColor=led, physicsClientId=self._cid)
+        p.changeVisualShape(
+            sc.table, sc.links["light_link"], rgbaColor=bulb, physicsClientId=self._cid
+        )
+        p.changeVisualShape(
+            sc.table, sc.links["led_link"], rgbaColor=led, physicsClientId=self._cid
+        )
 
     def joint_targets(self, action: np.ndarray) -> np.ndarray:
         """Arm joint targets (7,) for a relative action (7,) from the current TCP pose."""
@@ -243,7 +301,14 @@ class CalvinTableEnv(gym.Env):
         p, sc, cid = self._p, self.scene, self._cid
         a = np.clip(np.asarray(action, np.float64).reshape(7), -1.0, 1.0)
         q = self.joint_targets(a)
-        p.setJointMotorControlArray(sc.robot, list(sc.arm), p.POSITION_CONTROL, targetPositions=q.tolist(), forces=[MAX_JOINT_FORCE] * 7, physicsClientId=cid)
+        p.setJointMotorControlArray(
+            sc.robot,
+            list(sc.arm),
+            p.POSITION_CONTROL,
+            targetPositions=q.tolist(),
+            forces=[MAX_JOINT_FORCE] * 7,
+            physicsClientId=cid,
+        )
         self._gripper_action = 1.0 if a[6] > 0 else -1.0
         self._set_gripper(a[6])
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
@@ -271,13 +336,18 @@ class CalvinTableEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         p, n = self._p, self.config.render_size
-        view = p.computeViewMatrix(STATIC_CAMERA["eye"], STATIC_CAMERA["target"], (0, 0, 1), physicsClientId=self._cid)
-        proj = p.computeProjectionMatrixFOV(STATIC_CAMERA["fov"], 1.0, 0.01, 10.0, physicsClientId=self._cid)
-        img = p.getCameraImage(n, n, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
+        view = p.computeViewMatrix(
+            STATIC_CAMERA["eye"], STATIC_CAMERA["target"], (0, 0, 1), physicsClientId=self._cid
+        )
+        proj = p.computeProjectionMatrixFOV(
+            STATIC_CAMERA["fov"], 1.0, 0.01, 10.0, physicsClientId=self._cid
+        )
+        img = p.getCameraImage(
+            n, n, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid
+        )
         return np.asarray(img[2], np.uint8).reshape(n, n, 4)[..., :3].copy()
 
     def close(self) -> None:
         if getattr(self, "_cid", None) is not None:
             self._p.disconnect(physicsClientId=self._cid)
             self._cid = None
-

@@ -40,7 +40,15 @@ __all__ = [
 SCALE = 0.8  # CALVIN's global scaling of the table
 SOURCES = ("primitives", "calvin")
 ROBOT_BASE = (-0.34, -0.46, 0.24)
-INITIAL_JOINTS = (-1.21779206, 1.03987646, 2.11978261, -2.34205014, -0.87015947, 1.64119353, 0.55344866)
+INITIAL_JOINTS = (
+    -1.21779206,
+    1.03987646,
+    2.11978261,
+    -2.34205014,
+    -0.87015947,
+    1.64119353,
+    0.55344866,
+)
 GRIPPER_OPEN = 0.04  # per finger, m
 MAX_JOINT_FORCE = 200.0
 # The articulated joints, in CALVIN's scene_obs order.
@@ -133,7 +141,9 @@ def primitives_urdf() -> str:
         _box("drawer_back", w(-0.02, 0.06, 0.30), w(0.38, 0.16, 0.42), WOOD),
         *(
             _box(f"leg{i}", w(x - 0.02, y - 0.016, 0.0), w(x + 0.02, y + 0.016, 0.42), WOOD)
-            for i, (x, y) in enumerate([(-0.42, -0.164), (0.42, -0.164), (-0.42, 0.164), (0.42, 0.164)])
+            for i, (x, y) in enumerate(
+                [(-0.42, -0.164), (0.42, -0.164), (-0.42, 0.164), (0.42, 0.164)]
+            )
         ),
         _box("back", w(-0.44, 0.16, 0.42), w(0.44, 0.18, 0.648), WOOD),  # the back wall
         _box("roof", w(-0.44, 0.128, 0.628), w(0.44, 0.18, 0.648), WOOD),
@@ -141,10 +151,40 @@ def primitives_urdf() -> str:
         _box("side_r", w(0.40, 0.02, 0.42), w(0.44, 0.18, 0.648), WOOD),
     ]
     parts = [_link("base_link", base, 0.0)]
-    parts.append(_link("button_link", [_box("button", (-0.04, 0.0, -0.04), (0.04, 0.03, 0.04), "0 0 0 1")], 0.15))
-    parts.append(_joint("base__button", "prismatic", "button_link", (-0.15, -0.15, 0.575), (math.pi / 2, 0, 0), (0, -1, 0), 0.025))
-    parts.append(_link("switch_link", [_box("switch", (-0.075, 0.0, -0.03), (0.075, 0.08, 0.01), GRAY)], 0.24))
-    parts.append(_joint("base__switch", "prismatic", "switch_link", (0.375, 0.0761602540378436, 0.618612159321677), (5 * math.pi / 6, 0, 0), (0, 0, -1), 0.11))
+    parts.append(
+        _link(
+            "button_link",
+            [_box("button", (-0.04, 0.0, -0.04), (0.04, 0.03, 0.04), "0 0 0 1")],
+            0.15,
+        )
+    )
+    parts.append(
+        _joint(
+            "base__button",
+            "prismatic",
+            "button_link",
+            (-0.15, -0.15, 0.575),
+            (math.pi / 2, 0, 0),
+            (0, -1, 0),
+            0.025,
+        )
+    )
+    parts.append(
+        _link(
+            "switch_link", [_box("switch", (-0.075, 0.0, -0.03), (0.075, 0.08, 0.01), GRAY)], 0.24
+        )
+    )
+    parts.append(
+        _joint(
+            "base__switch",
+            "prismatic",
+            "switch_link",
+            (0.375, 0.0761602540378436, 0.618612159321677),
+            (5 * math.pi / 6, 0, 0),
+            (0, 0, -1),
+            0.11,
+        )
+    )
     door = [
         _box("panel", (0.0, -0.138, 0.0), (0.35, 0.138, 0.025), WHITE),
         _box("bar", (0.15, -0.1, 0.065), (0.2, 0.1, 0.1), GRAY),
@@ -152,7 +192,17 @@ def primitives_urdf() -> str:
         _box("stem_hi", (0.165, 0.08, 0.025), (0.185, 0.1, 0.065), GRAY),
     ]
     parts.append(_link("slide_link", door, 1.5))
-    parts.append(_joint("base__slide", "prismatic", "slide_link", (-0.125, 0.09375, 0.66908), (math.pi / 3, 0, 0), (-1, 0, 0), 0.35))
+    parts.append(
+        _joint(
+            "base__slide",
+            "prismatic",
+            "slide_link",
+            (-0.125, 0.09375, 0.66908),
+            (math.pi / 3, 0, 0),
+            (-1, 0, 0),
+            0.35,
+        )
+    )
     drawer = [
         _box("bottom", (-0.275, -0.025, -0.075), (0.275, 0.0, 0.225), WHITE),
         _box("front", (-0.275, 0.0, 0.2), (0.275, 0.1, 0.225), WHITE),
@@ -164,19 +214,57 @@ def primitives_urdf() -> str:
         _box("stem_r", (0.12, 0.035, 0.225), (0.14, 0.065, 0.29), GRAY),
     ]
     parts.append(_link("drawer_link", drawer, 4.2))
-    parts.append(_joint("base__drawer", "prismatic", "drawer_link", (0.225, 0.0, 0.4), (math.pi / 2, 0, 0), (0, 0, 1), 0.275))
-    parts.append(_link("led_link", [_box("led", (-0.1, 0.0, -0.025), (0.1, 0.02, 0.025), WHITE)], 0.2))
-    parts.append(_joint("base__led", "fixed", "led_link", (-0.15, 0.2, 0.809807621135331), (math.pi / 2, 0, 0)))
-    parts.append(_link("light_link", [_box("light", (-0.035, 0.0, -0.07), (0.035, 0.062, 0.0), WHITE)], 0.17))
-    parts.append(_joint("base__light", "fixed", "light_link", (0.375, 0.165, 0.80981), (math.pi / 2, 0, 0)))
+    parts.append(
+        _joint(
+            "base__drawer",
+            "prismatic",
+            "drawer_link",
+            (0.225, 0.0, 0.4),
+            (math.pi / 2, 0, 0),
+            (0, 0, 1),
+            0.275,
+        )
+    )
+    parts.append(
+        _link("led_link", [_box("led", (-0.1, 0.0, -0.025), (0.1, 0.02, 0.025), WHITE)], 0.2)
+    )
+    parts.append(
+        _joint(
+            "base__led", "fixed", "led_link", (-0.15, 0.2, 0.809807621135331), (math.pi / 2, 0, 0)
+        )
+    )
+    parts.append(
+        _link("light_link", [_box("light", (-0.035, 0.0, -0.07), (0.035, 0.062, 0.0), WHITE)], 0.17)
+    )
+    parts.append(
+        _joint("base__light", "fixed", "light_link", (0.375, 0.165, 0.80981), (math.pi / 2, 0, 0))
+    )
     # the right cabinet behind the switch: its front face is the door's back plane (the
     # door's joint frame, z <= 0), leaning back 30 degrees
     cabinet = [_box("cabinet", (0.3625, -0.138, -0.12), (0.65, 0.138, 0.0), WOOD)]
     parts.append(_link("cabinet_link", cabinet, 1.0))
-    parts.append(_joint("base__cabinet", "fixed", "cabinet_link", (-0.125, 0.09375, 0.66908), (math.pi / 3, 0, 0)))
-    parts.append(_link("plank_link", [_box("plank", (-0.325, 0.0, -0.088), (0.325, 0.025, 0.088), WOOD)], 2.8))
-    parts.append(_joint("base__plank", "fixed", "plank_link", (-0.125, 0.1125, 0.525), (math.pi / 2, 0, 0)))
-    return '<?xml version="1.0"?><robot name="calvin_table_D_primitives">' + "".join(parts) + "</robot>"
+    parts.append(
+        _joint(
+            "base__cabinet",
+            "fixed",
+            "cabinet_link",
+            (-0.125, 0.09375, 0.66908),
+            (math.pi / 3, 0, 0),
+        )
+    )
+    parts.append(
+        _link(
+            "plank_link", [_box("plank", (-0.325, 0.0, -0.088), (0.325, 0.025, 0.088), WOOD)], 2.8
+        )
+    )
+    parts.append(
+        _joint("base__plank", "fixed", "plank_link", (-0.125, 0.1125, 0.525), (math.pi / 2, 0, 0))
+    )
+    return (
+        '<?xml version="1.0"?><robot name="calvin_table_D_primitives">'
+        + "".join(parts)
+        + "</robot>"
+    )
 
 
 _URDF_CACHE: dict[str, str] = {}
@@ -206,7 +294,9 @@ def _names(p: Any, body: int, cid: int) -> tuple[dict[str, int], dict[str, int]]
     return joints, links
 
 
-def load_scene(p: Any, cid: int, source: str = "primitives", data_dir: str | os.PathLike | None = None) -> Scene:
+def load_scene(
+    p: Any, cid: int, source: str = "primitives", data_dir: str | os.PathLike | None = None
+) -> Scene:
     """Load the table and the Panda into client ``cid`` (of the pybullet module ``p``).
 
     ``source`` "primitives" needs nothing outside the project; "calvin" reads CALVIN's files
@@ -225,9 +315,17 @@ def load_scene(p: Any, cid: int, source: str = "primitives", data_dir: str | os.
         for rel in (TABLE_FILE, PANDA_FILE):
             if not (root / rel).exists():
                 raise FileNotFoundError(f"data_dir: {root / rel} does not exist")
-        table = p.loadURDF(str(root / TABLE_FILE), [0, 0, 0], useFixedBase=True, globalScaling=SCALE, physicsClientId=cid)
+        table = p.loadURDF(
+            str(root / TABLE_FILE),
+            [0, 0, 0],
+            useFixedBase=True,
+            globalScaling=SCALE,
+            physicsClientId=cid,
+        )
         robot_file = str(root / PANDA_FILE)
-    robot = p.loadURDF(robot_file, list(ROBOT_BASE), [0, 0, 0, 1], useFixedBase=True, physicsClientId=cid)
+    robot = p.loadURDF(
+        robot_file, list(ROBOT_BASE), [0, 0, 0, 1], useFixedBase=True, physicsClientId=cid
+    )
     t_joints, t_links = _names(p, table, cid)
     r_joints, r_links = _names(p, robot, cid)
     arm = tuple(r_joints[f"panda_joint{i}"] for i in range(1, 8))
@@ -254,7 +352,12 @@ def landmarks(p: Any, scene: Scene) -> dict[str, np.ndarray]:
     the scene's current joint states (points of :data:`LANDMARKS`, scaled by 0.8)."""
     out = {}
     for name, (link, local) in LANDMARKS.items():
-        state = p.getLinkState(scene.table, scene.links[link], computeForwardKinematics=True, physicsClientId=scene.client)
+        state = p.getLinkState(
+            scene.table,
+            scene.links[link],
+            computeForwardKinematics=True,
+            physicsClientId=scene.client,
+        )
         pos, orn = state[4], state[5]
         local_scaled = [SCALE * v for v in local]
         world, _ = p.multiplyTransforms(pos, orn, local_scaled, [0, 0, 0, 1])

@@ -180,7 +180,9 @@ def run_skill(
     start when None) with action noise of std ``noise``; see the module doc."""
     scene_obs = sample_scene(skill, rng) if scene_obs is None else np.asarray(scene_obs, float)
     joints = np.asarray(INITIAL_JOINTS if joints is None else joints, float)
-    obs, _ = env.reset(options={"scene_obs": scene_obs, "robot_joints": joints, "horizon": max_steps})
+    obs, _ = env.reset(
+        options={"scene_obs": scene_obs, "robot_joints": joints, "horizon": max_steps}
+    )
     start = env.start_scene_obs
     phases = plan(skill, env.landmarks())
     robot, scene, actions = [], [], []

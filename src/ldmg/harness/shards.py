@@ -143,7 +143,9 @@ def write_replay_store(
     g = root.create_group("data")
     for k, v in data.items():
         v = np.asarray(v, np.float32)
-        g.create_array(k, data=v, chunks=(max(1, min(chunk_steps, n_steps)), *v.shape[1:]), compressors=comp)
+        g.create_array(
+            k, data=v, chunks=(max(1, min(chunk_steps, n_steps)), *v.shape[1:]), compressors=comp
+        )
     m = root.create_group("meta")
     m.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
     for k, v in (meta or {}).items():

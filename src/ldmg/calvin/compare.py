@@ -1,0 +1,115 @@
+"""How far the primitives rebuild is from CALVIN's own files: a table of world positions.
+
+For each source at the same joint states (all articulations at 0, then at the top of their
+ranges): the world origins of the articulated links (from the joints), the landmark points
+(:func:`ldmg.calvin.scene.landmarks`: the same link-frame points in both), the surface a ray
+meets when cast at each landmark from the robot's side (the geometry itself: boxes against
+CALVIN's meshes), each link's bounding-box centre, and the TCP and fingertip bottom at the
+initial arm joints. Run ``python -m ldmg.calvin.compare --data-dir DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ldmg.calvin.scene import ARTICULATIONS, INITIAL_JOINTS, JOINT_RANGES, landmarks, load_scene
+
+__all__ = ["DEFAULT_DATA_DIR", "compare", "format_rows", "measure"]
+
+DEFAULT_DATA_DIR = Path("/work/shared/calvin/scene_D")
+# ray directions (world) toward each landmark: from the robot's side / from above
+RAYS = {
+    "door_handle": (0.0, 1.0, 0.0),
+    "drawer_handle": (0.0, 1.0, 0.0),
+    "switch": (0.0, 1.0, 0.0),
+    "button": (0.0, 0.0, -1.0),
+}
+LINKS = ("slide_link", "drawer_link", "button_link", "switch_link", "led_link", "light_link")
+
+
+def measure(source: str, data_dir: Path | None, top: bool) -> dict[str, np.ndarray]:
+    """Named world points (3,) of one source with every articulation at 0 (``top``: at the
+    top of its range)."""
+    import pybullet as p
+
+    cid = p.connect(p.DIRECT)
+    try:
+        sc = load_scene(p, cid, source, data_dir)
+        for name in ARTICULATIONS:
+            q = JOINT_RANGES[name][1] if top else 0.0
+            p.resetJointState(sc.table, sc.joints[name], q, physicsClientId=cid)
+        for j, q in zip(sc.arm, INITIAL_JOINTS, strict=True):
+            p.resetJointState(sc.robot, j, q, physicsClientId=cid)
+        out: dict[str, np.ndarray] = {}
+        for name in ARTICULATIONS:
+            out[f"{name} origin"] = np.asarray(
+                p.getLinkState(sc.table, sc.joints[name], physicsClientId=cid)[4]
+            )
+        for name, point in landmarks(p, sc).items():
+            out[f"{name} point"] = point
+            d = np.asarray(RAYS[name])
+            hit = p.rayTest(
+                (point - 0.3 * d).tolist(), (point + 0.3 * d).tolist(), physicsClientId=cid
+            )[0]
+            out[f"{name} surface (ray)"] = np.asarray(hit[3]) if hit[0] >= 0 else np.full(3, np.nan)
+        for link in LINKS:
+            lo, hi = p.getAABB(sc.table, sc.links[link], physicsClientId=cid)
+            out[f"{link} box centre"] = 0.5 * (np.asarray(lo) + np.asarray(hi))
+            out[f"{link} box size"] = np.asarray(hi) - np.asarray(lo)
+        out["tcp"] = np.asarray(
+            p.getLinkState(sc.robot, sc.tcp, computeForwardKinematics=True, physicsClientId=cid)[4]
+        )
+        lows = [p.getAABB(sc.robot, f, physicsClientId=cid)[0][2] for f in sc.fingers]
+        out["fingertip bottom z"] = np.array([np.nan, np.nan, min(lows)])
+        return out
+    finally:
+        p.disconnect(cid)
+
+
+def compare(data_dir: Path) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
+    """Rows (name, rebuild (3,), CALVIN (3,), distance m) at joints 0 and at range tops."""
+    rows = []
+    for top in (False, True):
+        a = measure("primitives", None, top)
+        b = measure("calvin", data_dir, top)
+        tag = "q=max" if top else "q=0"
+        for k in a:
+            if top and k in ("tcp", "fingertip bottom z"):
+                continue
+            dist = (
+                float(np.nanmax(np.abs(a[k] - b[k])))
+                if "size" in k
+                else float(np.linalg.norm(np.nan_to_num(a[k] - b[k])))
+            )
+            rows.append((f"{k} ({tag})", a[k], b[k], dist))
+    return rows
+
+
+def format_rows(rows: list[tuple[str, np.ndarray, np.ndarray, float]]) -> str:
+    """A markdown table of :func:`compare`'s rows (metres)."""
+    fmt = lambda v: "(" + ", ".join("-" if np.isnan(x) else f"{x:+.3f}" for x in v) + ")"  # noqa: E731
+    lines = ["| point | rebuild (a) | CALVIN (b) | distance (m) |", "|---|---|---|---|"]
+    lines += [f"| {n} | {fmt(a)} | {fmt(b)} | {d:.3f} |" for n, a, b, d in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ldmg.calvin.compare", description=__doc__)
+    parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
+    args = parser.parse_args(argv)
+    if not args.data_dir.exists():
+        print(
+            f"python -m ldmg.calvin.compare: error: no such directory {args.data_dir}",
+            file=sys.stderr,
+        )
+        return 2
+    print(format_rows(compare(args.data_dir)))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
