@@ -88,7 +88,9 @@ def test_oracle_reverse_tasks():
 
 def test_oracle_on_forced_joint_states(env):
     """Joint states forced in the simulator end the episode with the oracle's task."""
-    p, sc = env._p, env.scene
+    import pybullet as p
+
+    sc = env.scene
     cases = [
         ("base__slide", 0.2, "move_slider_left"),
         ("base__drawer", 0.15, "open_drawer"),

@@ -13,10 +13,18 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ldmg.calvin.scene import ARTICULATIONS, INITIAL_JOINTS, JOINT_RANGES, landmarks, load_scene
+from ldmg.calvin.scene import (
+    ARTICULATIONS,
+    INITIAL_JOINTS,
+    JOINT_RANGES,
+    Scene,
+    landmarks,
+    load_scene,
+)
 
 __all__ = ["DEFAULT_DATA_DIR", "compare", "format_rows", "measure"]
 
@@ -31,60 +39,62 @@ RAYS = {
 LINKS = ("slide_link", "drawer_link", "button_link", "switch_link", "led_link", "light_link")
 
 
-def measure(source: str, data_dir: Path | None, top: bool) -> dict[str, np.ndarray]:
-    """Named world points (3,) of one source with every articulation at 0 (``top``: at the
-    top of its range)."""
-    import pybullet as p
-
-    cid = p.connect(p.DIRECT)
-    try:
-        sc = load_scene(p, cid, source, data_dir)
-        for name in ARTICULATIONS:
-            q = JOINT_RANGES[name][1] if top else 0.0
-            p.resetJointState(sc.table, sc.joints[name], q, physicsClientId=cid)
-        for j, q in zip(sc.arm, INITIAL_JOINTS, strict=True):
-            p.resetJointState(sc.robot, j, q, physicsClientId=cid)
-        out: dict[str, np.ndarray] = {}
-        for name in ARTICULATIONS:
-            out[f"{name} origin"] = np.asarray(
-                p.getLinkState(sc.table, sc.joints[name], physicsClientId=cid)[4]
-            )
-        for name, point in landmarks(p, sc).items():
-            out[f"{name} point"] = point
-            d = np.asarray(RAYS[name])
-            hit = p.rayTest(
-                (point - 0.3 * d).tolist(), (point + 0.3 * d).tolist(), physicsClientId=cid
-            )[0]
-            out[f"{name} surface (ray)"] = np.asarray(hit[3]) if hit[0] >= 0 else np.full(3, np.nan)
-        for link in LINKS:
-            lo, hi = p.getAABB(sc.table, sc.links[link], physicsClientId=cid)
-            out[f"{link} box centre"] = 0.5 * (np.asarray(lo) + np.asarray(hi))
-            out[f"{link} box size"] = np.asarray(hi) - np.asarray(lo)
+def _points(p: Any, sc: Scene, top: bool) -> dict[str, np.ndarray]:
+    cid = sc.client
+    for name in ARTICULATIONS:
+        q = JOINT_RANGES[name][1] if top else 0.0
+        p.resetJointState(sc.table, sc.joints[name], q, physicsClientId=cid)
+    out: dict[str, np.ndarray] = {}
+    for name in ARTICULATIONS:
+        out[f"{name} origin"] = np.asarray(
+            p.getLinkState(sc.table, sc.joints[name], physicsClientId=cid)[4]
+        )
+    for name, point in landmarks(p, sc).items():
+        out[f"{name} point"] = point
+        d = np.asarray(RAYS[name])
+        hit = p.rayTest(
+            (point - 0.3 * d).tolist(), (point + 0.3 * d).tolist(), physicsClientId=cid
+        )[0]
+        out[f"{name} surface (ray)"] = np.asarray(hit[3]) if hit[0] >= 0 else np.full(3, np.nan)
+    for link in LINKS:
+        lo, hi = p.getAABB(sc.table, sc.links[link], physicsClientId=cid)
+        out[f"{link} box centre"] = 0.5 * (np.asarray(lo) + np.asarray(hi))
+        out[f"{link} box size"] = np.asarray(hi) - np.asarray(lo)
+    if not top:
         out["tcp"] = np.asarray(
             p.getLinkState(sc.robot, sc.tcp, computeForwardKinematics=True, physicsClientId=cid)[4]
         )
         lows = [p.getAABB(sc.robot, f, physicsClientId=cid)[0][2] for f in sc.fingers]
         out["fingertip bottom z"] = np.array([np.nan, np.nan, min(lows)])
-        return out
+    return out
+
+
+def measure(source: str, data_dir: Path | None) -> dict[bool, dict[str, np.ndarray]]:
+    """Named world points (3,) of one source with every articulation at 0 (key False) and
+    at the top of its range (key True), the arm at its initial joints."""
+    import pybullet as p
+
+    cid = p.connect(p.DIRECT)
+    try:
+        sc = load_scene(p, cid, source, data_dir)
+        for j, q in zip(sc.arm, INITIAL_JOINTS, strict=True):
+            p.resetJointState(sc.robot, j, q, physicsClientId=cid)
+        return {top: _points(p, sc, top) for top in (False, True)}
     finally:
         p.disconnect(cid)
 
 
 def compare(data_dir: Path) -> list[tuple[str, np.ndarray, np.ndarray, float]]:
-    """Rows (name, rebuild (3,), CALVIN (3,), distance m) at joints 0 and at range tops."""
+    """Rows (name, rebuild (3,), CALVIN (3,), distance m) at joints 0 and at range tops
+    (for sizes the largest per-axis difference)."""
+    a_all, b_all = measure("primitives", None), measure("calvin", data_dir)
     rows = []
     for top in (False, True):
-        a = measure("primitives", None, top)
-        b = measure("calvin", data_dir, top)
+        a, b = a_all[top], b_all[top]
         tag = "q=max" if top else "q=0"
         for k in a:
-            if top and k in ("tcp", "fingertip bottom z"):
-                continue
-            dist = (
-                float(np.nanmax(np.abs(a[k] - b[k])))
-                if "size" in k
-                else float(np.linalg.norm(np.nan_to_num(a[k] - b[k])))
-            )
+            diff = np.nan_to_num(a[k] - b[k])
+            dist = float(np.abs(diff).max()) if "size" in k else float(np.linalg.norm(diff))
             rows.append((f"{k} ({tag})", a[k], b[k], dist))
     return rows
 
