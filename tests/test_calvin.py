@@ -159,15 +159,23 @@ def test_collect_roundtrip_and_resume(tmp_path, capsys):
     assert store["data"]["action"].shape == (ends[-1], 7)
     labels = [store["attrs"]["outcomes"][i] for i in store["meta"]["label"]]
     assert labels[:2] == ["move_slider_left", "move_slider_right"]
-    # resume: a deleted shard is recollected and the store is the same
+    # resume after a killed run (shards on disk, no store): only the missing shard is redone
+    import shutil
+
     shard_dir = cfg.out.with_name("p.zarr.shards")
+    shutil.rmtree(cfg.out)
     shard_path(shard_dir, 1).unlink()
-    again = collect(CollectConfig(**{**cfg.__dict__, "overwrite": True}))
+    kept = shard_path(shard_dir, 0).stat().st_mtime_ns
+    again = collect(cfg)
+    assert shard_path(shard_dir, 0).stat().st_mtime_ns == kept
     store2 = read_replay_store(cfg.out)
     np.testing.assert_array_equal(store["data"]["action"], store2["data"]["action"])
     assert again["episodes"] == 2
     # a complete store with the same arguments is left alone
     assert collect(cfg)["seconds"] == 0.0
+    # shards of another run are refused
+    with pytest.raises(ValueError, match="another run"):
+        collect(CollectConfig(**{**cfg.__dict__, "seed": 1, "overwrite": True}))
 
 
 def test_collect_config_validation():
