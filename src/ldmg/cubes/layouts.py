@@ -393,6 +393,42 @@ _BUILTIN_SPECS: dict[str, dict[str, Any]] = {
             "yellow": {"xy": [400, 200], "jitter": 30},
         },
     },
+    "obstacle_on_line": {
+        "description": "One obstacle between agent and goal: Red on the straight line from the "
+        "agent to Blue, Green and Yellow in the corners behind the agent (designed for the "
+        "scale and sensitivity studies).",
+        "agent": {"xy": [430, 256], "jitter": 20},
+        "cubes": {
+            "blue": {"xy": [70, 256], "jitter": 20},
+            "red": {"xy": [250, 256], "jitter": 10},
+            "green": {"xy": [440, 460], "jitter": 15},
+            "yellow": {"xy": [440, 52], "jitter": 15},
+        },
+    },
+    "two_in_a_row": {
+        "description": "Two obstacles in a row on the line from the agent to Blue (Red nearer the "
+        "agent, then Green), Yellow in a corner behind the agent (designed for the scale and "
+        "sensitivity studies).",
+        "agent": {"xy": [450, 256], "jitter": 15},
+        "cubes": {
+            "blue": {"xy": [55, 256], "jitter": 15},
+            "red": {"xy": [330, 256], "jitter": 10},
+            "green": {"xy": [190, 256], "jitter": 10},
+            "yellow": {"xy": [450, 52], "jitter": 15},
+        },
+    },
+    "wall_of_three": {
+        "description": "Blue behind a wall of three: Red, Green and Yellow stacked 70 px apart "
+        "across the line from the agent to Blue, too close for the agent to pass between them "
+        "(designed for the scale and sensitivity studies).",
+        "agent": {"xy": [440, 256], "jitter": 20},
+        "cubes": {
+            "blue": {"xy": [70, 256], "jitter": 20},
+            "red": {"xy": [210, 256], "jitter": 5},
+            "green": {"xy": [210, 186], "jitter": 5},
+            "yellow": {"xy": [210, 326], "jitter": 5},
+        },
+    },
 }
 
 
