@@ -418,15 +418,16 @@ _BUILTIN_SPECS: dict[str, dict[str, Any]] = {
         },
     },
     "wall_of_three": {
-        "description": "Blue behind a wall of three: Red, Green and Yellow stacked 70 px apart "
-        "across the line from the agent to Blue, too close for the agent to pass between them "
+        "description": "Blue behind a wall of three: Green, Red and Yellow 60 px apart across "
+        "the line from the agent to Blue, too close for the agent to pass between them; the wall "
+        "reaches further below the line than above it, so the short way round is over its top "
         "(designed for the scale and sensitivity studies).",
         "agent": {"xy": [440, 256], "jitter": 20},
         "cubes": {
             "blue": {"xy": [70, 256], "jitter": 20},
-            "red": {"xy": [210, 256], "jitter": 5},
-            "green": {"xy": [210, 186], "jitter": 5},
-            "yellow": {"xy": [210, 326], "jitter": 5},
+            "red": {"xy": [255, 286], "jitter": 1},
+            "green": {"xy": [255, 226], "jitter": 1},
+            "yellow": {"xy": [255, 346], "jitter": 1},
         },
     },
 }
