@@ -383,6 +383,7 @@ def run_angle_cell(spec: dict[str, Any]) -> dict[str, Any]:
     (OracleConfig fields), calls, policy (checkpoint or None)."""
     policy = load_policy_once(spec.get("policy"))
     classifier = load_classifier_once(None)
+    cpu0 = time.process_time()
     res, angles = measure_cell(
         policy,
         classifier,
@@ -396,7 +397,8 @@ def run_angle_cell(spec: dict[str, Any]) -> dict[str, Any]:
         OracleConfig(**spec.get("oracle", {})),
         spec.get("calls", "all"),
     )
-    return {**res.to_dict(), "angles": angles, "spec": spec}
+    cpu = round(time.process_time() - cpu0, 3)
+    return {**res.to_dict(), "angles": angles, "cpu_s": cpu, "spec": spec}
 
 
 # ----------------------------------------------------------------------------- command

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -156,12 +157,15 @@ def build_factory(scorer: dict[str, Any], policy: Any, classifier: Any) -> Any:
 
 def run_study_cell(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one cell from its spec (module docstring); returns ``CellResult.to_dict()`` plus
-    ``"scale"``, ``"scorer"`` (what the scorer was, with the perturbation) and ``"spec"``.
+    ``"scale"``, ``"scorer"`` (what the scorer was, with the perturbation), ``"cpu_s"`` (this
+    process's CPU seconds for the cell, model loading excluded: on a shared machine a better
+    measure of its cost than ``wall_s``) and ``"spec"``.
 
     A classifier cell without perturbation runs through ``run_cell``'s own classifier scorer
     (which gives the posterior that ``dng`` reads); PerturbedScorer keeps no posterior."""
     policy = load_policy_once(spec.get("policy"))
     classifier = load_classifier_once(spec.get("classifier"))
+    cpu0 = time.process_time()
     settings = EvalSettings(**spec.get("settings", {}))
     scorer = spec.get("scorer", {"kind": "classifier"})
     perturb = spec.get("perturb")
@@ -184,7 +188,8 @@ def run_study_cell(spec: dict[str, Any]) -> dict[str, Any]:
         scorer_factory=factory,
     )
     info = factory.info if factory is not None else {"kind": "classifier"}
-    return {**res.to_dict(), "scale": settings.scale, "scorer": info, "spec": spec}
+    cpu = round(time.process_time() - cpu0, 3)
+    return {**res.to_dict(), "scale": settings.scale, "scorer": info, "cpu_s": cpu, "spec": spec}
 
 
 def same_spec(done: dict, cell: Any) -> bool:
