@@ -132,6 +132,37 @@ class GuidanceConfig:
         return asdict(self)
 
 
+def in_guidance_window(cfg: GuidanceConfig, step: int, n_steps: int) -> bool:
+    """Whether step index ``step`` (0 = the noisiest) of ``n_steps`` denoising steps is
+    guided: ``cfg.guided`` and int(start N) <= step < int(stop N)."""
+    return cfg.guided and int(cfg.start * n_steps) <= step < int(cfg.stop * n_steps)
+
+
+def guidance_direction(cfg: GuidanceConfig, s: Scores) -> Tensor:
+    """``cfg.rule``'s g from a scorer's output, each row clipped to ``cfg.max_grad_norm``
+    when set, (B, D)."""
+    g = apply_rule(cfg.rule, s.f, s.dist, s.dist_grad, cfg.negatives, cfg.rho, s.posterior)
+    if cfg.max_grad_norm is not None:
+        norm = g.norm(dim=-1, keepdim=True)
+        g = g * (cfg.max_grad_norm / norm.clamp_min(cfg.max_grad_norm))
+    return g
+
+
+def guided_eps(eps: Tensor, g: Tensor, scale: float, alpha_bar: float) -> Tensor:
+    """Eq. 2: ``eps - s sqrt(1 - alpha_bar_k) g``; eps (B, T, Da), g (B, T * Da)."""
+    return eps - scale * (1.0 - alpha_bar) ** 0.5 * g.reshape(eps.shape).to(eps.dtype)
+
+
+def renoise(
+    x_prev: Tensor, alpha_bar_k: float, alpha_bar_prev: float, generator: torch.Generator | None
+) -> Tensor:
+    """Noise a sample at the level of ``alpha_bar_prev`` back to the level of ``alpha_bar_k``
+    (the forward q(x_k | x_prev)), any shape."""
+    ratio = alpha_bar_k / alpha_bar_prev
+    noise = torch.randn(x_prev.shape, generator=generator, device=x_prev.device, dtype=x_prev.dtype)
+    return ratio**0.5 * x_prev + (1.0 - ratio) ** 0.5 * noise
+
+
 @dataclass
 class StepDiagnostics:
     """What one denoiser call saw (all per sample, B = batch, J = obstacles).
@@ -226,18 +257,12 @@ class GuidedDDIMSampler:
 
     def guided_at(self, step: int) -> bool:
         """Whether DDIM step index ``step`` (0 = the noisiest) lies in the guidance window."""
-        cfg, n = self.guidance, len(self.timesteps)
-        return cfg.guided and int(cfg.start * n) <= step < int(cfg.stop * n)
+        return in_guidance_window(self.guidance, step, len(self.timesteps))
 
     def guidance_direction(self, s: Scores) -> Tensor:
         """The configured rule's g from a scorer's output, clipped to ``max_grad_norm``,
         (B, D)."""
-        cfg = self.guidance
-        g = apply_rule(cfg.rule, s.f, s.dist, s.dist_grad, cfg.negatives, cfg.rho, s.posterior)
-        if cfg.max_grad_norm is not None:
-            norm = g.norm(dim=-1, keepdim=True)
-            g = g * (cfg.max_grad_norm / norm.clamp_min(cfg.max_grad_norm))
-        return g
+        return guidance_direction(self.guidance, s)
 
     def sample(
         self,
@@ -286,7 +311,6 @@ class GuidedDDIMSampler:
             guided = self.guided_at(step)
             k_batch = torch.full((batch,), k, dtype=torch.long, device=x.device)
             ab = self.alpha_bar(k)
-            sqrt_1m_ab = (1.0 - ab) ** 0.5
             if guided and cfg.strategy == "itps":
                 assert scorer is not None
                 for i in range(cfg.mcmc_steps):
@@ -294,7 +318,7 @@ class GuidedDDIMSampler:
                         eps = model(x, k_batch, cond)
                     s = scorer(x, k_batch, cond)
                     g = self.guidance_direction(s)
-                    eps_hat = eps - cfg.scale * sqrt_1m_ab * g.reshape(eps.shape).to(eps.dtype)
+                    eps_hat = guided_eps(eps, g, cfg.scale, ab)
                     if return_diagnostics:
                         diags.append(self._diagnose(k, i, s, g, kind="mcmc"))
                     with torch.no_grad():
@@ -321,7 +345,7 @@ class GuidedDDIMSampler:
                     s = scorer(x, k_batch, cond)
                     scored += 1
                     g = self.guidance_direction(s)
-                    eps_hat = eps - cfg.scale * sqrt_1m_ab * g.reshape(eps.shape).to(eps.dtype)
+                    eps_hat = guided_eps(eps, g, cfg.scale, ab)
                     if return_diagnostics:
                         diags.append(self._diagnose(k, r, s, g))
                 with torch.no_grad():
@@ -385,11 +409,7 @@ class GuidedDDIMSampler:
 
     def renoise(self, x_prev: Tensor, k: int, generator: torch.Generator | None) -> Tensor:
         """Noise a sample at level prev(k) back to level k (forward q(x_k | x_prev))."""
-        ratio = self.alpha_bar(k) / self.alpha_bar(self._prev(k))
-        noise = torch.randn(
-            x_prev.shape, generator=generator, device=x_prev.device, dtype=x_prev.dtype
-        )
-        return ratio**0.5 * x_prev + (1.0 - ratio) ** 0.5 * noise
+        return renoise(x_prev, self.alpha_bar(k), self.alpha_bar(self._prev(k)), generator)
 
     def _diagnose(
         self, k: int, r: int, s: Scores, g: Tensor, kind: str = "ddim"
