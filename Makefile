@@ -3,8 +3,16 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The LeRobot integration's tests run in their own environment: LeRobot 0.7 needs Python >= 3.12,
+# and torch for 3.12 comes from the index as the CUDA build (it runs on CPU). Built once, cached
+# outside the checkout; `make test` builds it on first use unless LDMG_SKIP_LEROBOT is set.
+# The first Python 3.12 found: python3.12 on PATH, else pyenv's (override: LEROBOT_PY=...).
+LEROBOT_PY ?= $(firstword $(foreach p,python3.12 $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12),\
+  $(if $(shell $(p) --version 2>/dev/null),$(p))))
+LEROBOT_VENV ?= $(HOME)/.cache/ldmg/venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: venv test lint format reproduce ablation clean
+.PHONY: venv test lint format reproduce ablation clean test-lerobot lerobot-venv
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,6 +28,25 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest
+	@if [ -n "$$LDMG_SKIP_LEROBOT" ]; then \
+	  echo "make test: LeRobot integration tests skipped (LDMG_SKIP_LEROBOT is set)"; \
+	else $(MAKE) --no-print-directory test-lerobot; fi
+
+lerobot-venv: $(LEROBOT_STAMP)
+
+$(LEROBOT_STAMP): pyproject.toml
+	@echo "make test: building the LeRobot test environment in $(LEROBOT_VENV) (once: about 3.6 GB download, 6 GB disk, 15 min; skip with LDMG_SKIP_LEROBOT=1)"
+	@test -n "$(LEROBOT_PY)" || { echo "make test: no Python 3.12 found for the LeRobot tests: set LEROBOT_PY=/path/to/python3.12, or LDMG_SKIP_LEROBOT=1"; exit 1; }
+	test -x $(LEROBOT_VENV)/bin/python || $(LEROBOT_PY) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install --quiet --upgrade pip
+	$(LEROBOT_VENV)/bin/pip install --quiet torch==2.13.0 torchvision==0.28.0
+	# ldmg's own dependencies and the lerobot extra; the tests import ldmg from src/.
+	$(LEROBOT_VENV)/bin/pip install --quiet '.[lerobot]' 'pytest>=8'
+	$(LEROBOT_VENV)/bin/pip uninstall --quiet --yes ldmg
+	touch $@
+
+test-lerobot: $(LEROBOT_STAMP)
+	PYTHONPATH=src $(LEROBOT_VENV)/bin/python -m pytest tests/test_lerobot.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

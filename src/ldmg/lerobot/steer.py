@@ -1,0 +1,275 @@
+"""Inject eq. 2 into a LeRobot ``DiffusionPolicy``'s own sampling loop.
+
+LeRobot's ``DiffusionModel.conditional_sample`` draws the prior, calls
+``noise_scheduler.set_timesteps`` and then, for every timestep t, ``eps = unet(x, t,
+global_cond=...)`` and ``x = noise_scheduler.step(eps, t, x, generator=...).prev_sample``.
+While a :class:`Steering` is active, that loop runs unchanged with two additions:
+
+- a forward hook on ``policy.diffusion.unet`` replaces eps by eq. 2's
+  ``eps - s sqrt(1 - alpha_bar_t) g``, with g the configured rule's direction from the
+  scorer's output on the current chunk (only for the steps inside the guidance window);
+- ``policy.diffusion.noise_scheduler`` is wrapped so that each ``step`` runs the M repeats
+  of ``GuidanceConfig`` (``same_k``: M scheduler steps at the same t; ``renoise``: after each
+  of the first M - 1 steps the sample is noised back to level t).
+
+So ``select_action``, ``predict_action_chunk``, the observation queues, the prior noise and
+LeRobot's DDPM or DDIM scheduler are LeRobot's own. Guidance acts on the chunk the UNet
+sees: the *normalised* action chunk (B, horizon, action_dim); the scorer gets a
+:class:`LeRobotCond` whose ``unnormalize`` maps it to action units when one was given
+(:func:`action_unnormalizer` builds it from LeRobot's postprocessor). Leaving the context
+removes the hook and the wrapper: the policy is LeRobot's again.
+
+Unguided (``scale = 0`` or ``rule = "none"``) with ``repeats = 1`` calls neither the scorer
+nor anything else: LeRobot's outputs are unchanged bit for bit. DynaGuide's same-k repeats
+change the sampled distribution even at s = 0, as in :class:`ldmg.GuidedDDIMSampler`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ldmg.sampler import GuidanceConfig, guidance_direction, guided_eps, in_guidance_window, renoise
+from ldmg.scorers import Scorer
+
+Unnormalize = Callable[[Tensor], Tensor]
+
+
+@dataclass
+class LeRobotCond:
+    """The ``cond`` a scorer receives while a LeRobot policy is steered.
+
+    global_cond: (B, n_obs_steps * G) LeRobot's global conditioning: per observation step
+                 the normalised state, then image features and environment state, flattened.
+    n_obs_steps, state_dim: the layout of ``global_cond``'s state part.
+    unnormalize: maps a normalised chunk (B, T, Da) to action units, differentiably; None
+                 when the steering was given none (the scorer then works in normalised units).
+    """
+
+    global_cond: Tensor
+    n_obs_steps: int
+    state_dim: int
+    unnormalize: Unnormalize | None = None
+
+    @property
+    def state(self) -> Tensor:
+        """The normalised robot state of each observation step, (B, n_obs_steps, state_dim)."""
+        b = self.global_cond.shape[0]
+        return self.global_cond.reshape(b, self.n_obs_steps, -1)[..., : self.state_dim]
+
+    def actions(self, x: Tensor) -> Tensor:
+        """``x`` (B, T, Da) in action units (``unnormalize(x)``, or ``x`` without one)."""
+        return x if self.unnormalize is None else self.unnormalize(x)
+
+
+class _SteeredScheduler:
+    """LeRobot's scheduler with ``step`` running the configured M repeats; everything else
+    (``set_timesteps``, ``timesteps``, ``config``, ``add_noise``...) is the scheduler's own."""
+
+    def __init__(self, inner: Any, steering: Steering) -> None:
+        object.__setattr__(self, "_inner", inner)
+        object.__setattr__(self, "_steering", steering)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._inner, name, value)
+
+    def step(self, model_output: Tensor, timestep: Any, sample: Tensor, *args: Any, **kwargs: Any):
+        st, cfg = self._steering, self._steering.guidance
+        return_dict = kwargs.pop("return_dict", True)
+        out = self._inner.step(model_output, timestep, sample, *args, return_dict=True, **kwargs)
+        x = out.prev_sample
+        t = int(timestep)
+        for _ in range(1, cfg.repeats):
+            if cfg.repeat_mode == "renoise":
+                x = renoise(
+                    x, st.alpha_bar(t), st.alpha_bar(st.previous(t)), kwargs.get("generator")
+                )
+            t_batch = torch.full(x.shape[:1], t, dtype=torch.long, device=x.device)
+            eps = st.unet(x, t_batch, global_cond=st.last_global_cond)
+            out = self._inner.step(eps, timestep, x, *args, return_dict=True, **kwargs)
+            x = out.prev_sample
+        return out if return_dict else out.to_tuple()
+
+
+class Steering:
+    """Steers ``policy`` (a LeRobot ``DiffusionPolicy``) while active; see :func:`steer`.
+
+    ``denoiser_calls`` and ``scorer_calls`` count the (batched) UNet and scorer calls made
+    while active.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        scorer: Scorer | None,
+        guidance: GuidanceConfig,
+        unnormalize: Unnormalize | None = None,
+        reset: bool = True,
+    ) -> None:
+        if not isinstance(guidance, GuidanceConfig):
+            raise ValueError(f"guidance must be a GuidanceConfig, got {type(guidance).__name__}")
+        if guidance.strategy != "rule":
+            raise ValueError(
+                f"guidance.strategy must be 'rule' for a LeRobot policy, got {guidance.strategy!r}"
+            )
+        if guidance.guided and scorer is None:
+            raise ValueError(f"rule {guidance.rule!r} with scale {guidance.scale} needs a scorer")
+        model = getattr(policy, "diffusion", None)
+        for name in ("unet", "noise_scheduler"):
+            if not hasattr(model, name):
+                raise ValueError(f"policy must be a LeRobot DiffusionPolicy (no diffusion.{name})")
+        prediction = model.noise_scheduler.config.prediction_type
+        if prediction != "epsilon":
+            raise ValueError(
+                f"the policy's prediction_type must be 'epsilon' for eq. 2, got {prediction!r}"
+            )
+        self.policy = policy
+        self.scorer = scorer
+        self.guidance = guidance
+        self.unnormalize = unnormalize
+        self.reset = reset
+        self.unet = model.unet
+        self.denoiser_calls = 0
+        self.scorer_calls = 0
+        self.last_global_cond: Tensor | None = None
+        self._handle: Any = None
+        self._scheduler: Any = None
+
+    @property
+    def active(self) -> bool:
+        return self._handle is not None
+
+    def alpha_bar(self, t: int) -> float:
+        """LeRobot's scheduler's cumulative alpha at timestep t (the final one for t < 0)."""
+        sched = self._scheduler
+        if t < 0:
+            return float(getattr(sched, "final_alpha_cumprod", 1.0))
+        return float(sched.alphas_cumprod[t])
+
+    def previous(self, t: int) -> int:
+        """The timestep after t in the scheduler's current sequence (-1 after the last)."""
+        steps = [int(v) for v in self._scheduler.timesteps]
+        i = steps.index(t)
+        return steps[i + 1] if i + 1 < len(steps) else -1
+
+    def _hook(self, module: Any, args: tuple, kwargs: dict, output: Tensor) -> Tensor | None:
+        x = args[0]
+        t = args[1] if len(args) > 1 else kwargs["timestep"]
+        gc = args[2] if len(args) > 2 else kwargs.get("global_cond")
+        self.last_global_cond = gc
+        self.denoiser_calls += 1
+        steps = [int(v) for v in self._scheduler.timesteps]
+        t_all = torch.as_tensor(t).reshape(-1)
+        k = int(t_all[0])
+        if k not in steps or not bool((t_all == k).all()):
+            return None  # not a sampling-loop call (e.g. a training loss): LeRobot's eps
+        if not in_guidance_window(self.guidance, steps.index(k), len(steps)):
+            return None
+        assert self.scorer is not None
+        cfg = self.policy.config
+        cond = LeRobotCond(gc, cfg.n_obs_steps, cfg.robot_state_feature.shape[0], self.unnormalize)
+        k_batch = torch.full(x.shape[:1], k, dtype=torch.long, device=x.device)
+        scores = self.scorer(x, k_batch, cond)
+        self.scorer_calls += 1
+        g = guidance_direction(self.guidance, scores)
+        return guided_eps(output, g, self.guidance.scale, self.alpha_bar(k))
+
+    def attach(self) -> Steering:
+        """Install the hook and the scheduler wrapper (and clear the policy's queues)."""
+        model = self.policy.diffusion
+        if self.active or isinstance(model.noise_scheduler, _SteeredScheduler):
+            raise ValueError("policy is already steered: leave the other steer() first")
+        self._scheduler = model.noise_scheduler
+        model.noise_scheduler = _SteeredScheduler(self._scheduler, self)
+        self._handle = self.unet.register_forward_hook(self._hook, with_kwargs=True)
+        if self.reset:
+            self.policy.reset()
+        return self
+
+    def detach(self) -> None:
+        """Remove the hook and the wrapper (and clear the queues of steered actions)."""
+        if not self.active:
+            return
+        self._handle.remove()
+        self._handle = None
+        self.policy.diffusion.noise_scheduler = self._scheduler
+        self.last_global_cond = None
+        if self.reset:
+            self.policy.reset()
+
+    def __enter__(self) -> Steering:
+        return self.attach()
+
+    def __exit__(self, *exc: object) -> None:
+        self.detach()
+
+
+def steer(
+    policy: Any,
+    scorer: Scorer | None,
+    guidance: GuidanceConfig,
+    unnormalize: Unnormalize | None = None,
+    reset: bool = True,
+) -> Steering:
+    """Steer a LeRobot ``DiffusionPolicy`` while in the context::
+
+        with steer(policy, scorer, GuidanceConfig(rule="ldmg"), unnormalize):
+            action = policy.select_action(obs)
+
+    scorer: any ldmg scorer, called as ``scorer(x, k, cond)`` with x the noisy *normalised*
+        chunk (B, horizon, action_dim), k (B,) LeRobot's timestep and cond a
+        :class:`LeRobotCond` (None is allowed when ``guidance`` is unguided).
+    guidance: rule, scale, repeats, repeat_mode, start/stop window, max_grad_norm, as in
+        :class:`ldmg.GuidanceConfig` (strategy "rule" only).
+    unnormalize: differentiable map from the normalised chunk to action units, handed to
+        the scorer in ``cond`` (:func:`action_unnormalizer` of LeRobot's postprocessor).
+    reset: clear the policy's observation and action queues on entering and leaving, so
+        that no chunk sampled outside the context is executed inside it and vice versa.
+
+    Not for training: while active, every UNet call at one of the scheduler's inference
+    timesteps is guided.
+    """
+    return Steering(policy, scorer, guidance, unnormalize=unnormalize, reset=reset)
+
+
+def action_unnormalizer(postprocessor: Any) -> Unnormalize:
+    """The action unnormalisation of a LeRobot postprocessor pipeline as a differentiable
+    function of a normalised chunk (B, T, Da) (its ``UnnormalizerProcessorStep``)."""
+    from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
+
+    found = [
+        s for s in getattr(postprocessor, "steps", ()) if isinstance(s, UnnormalizerProcessorStep)
+    ]
+    if len(found) != 1:
+        raise ValueError(
+            f"postprocessor must have one UnnormalizerProcessorStep, found {len(found)}"
+        )
+    step = found[0]
+
+    def unnormalize(x: Tensor) -> Tensor:
+        return step(create_transition(action=x))[TransitionKey.ACTION]
+
+    return unnormalize
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[Any, Any, Any]:
+    """A LeRobot ``DiffusionPolicy`` checkpoint directory -> (policy, preprocessor,
+    postprocessor), in eval mode on ``device``."""
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise ValueError(f"path must be a LeRobot checkpoint directory with config.json: {path}")
+    policy = DiffusionPolicy.from_pretrained(str(path))
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    return policy, pre, post
