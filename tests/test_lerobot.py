@@ -7,6 +7,7 @@ on a state-only config (robot state + environment state, no images).
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import subprocess
@@ -198,44 +199,63 @@ def test_action_unnormalizer_is_the_postprocessor_and_differentiable():
     assert torch.allclose(x.grad[0, 0], torch.tensor([2.0, 2.0]))  # (max - min) / 2
 
 
-def guided_minus_unguided(cfg, target, obstacle, seeds, scheduler="DDPM"):
-    """Per seed: distance of the executed chunk's last action to the target and to the
-    obstacle, unguided and steered (8 actions = the whole horizon per chunk)."""
-    rows = []
+TARGET = [1.5, 2.5]
+RULES = ("positive", "additive", "perp_neg", "ldmg")
+
+
+@functools.cache
+def end_distances(scheduler: str, sigma: float, seeds: tuple[int, ...] = (0, 1, 2, 3)) -> dict:
+    """Per seed (a fresh random policy each), the mean distance of the executed chunk's last
+    action (7 actions: the chunk from the current observation on) to the target and to the
+    obstacle, unguided ("none") and steered by each rule at s = 1, M = 1. The obstacle sits
+    where that policy's unguided chunks end (their mean), the target away from it."""
+    out = {name: [] for name in ("none", *RULES)}
     for seed in seeds:
         policy, pre, post = tiny(scheduler, seed=seed, n_action_steps=7)
         unnorm = action_unnormalizer(post)
-        scorer = end_point_scorer(target, obstacle, unnorm)
         base = rollout(policy, pre, post, seed, steps=7)[:, -1]
-        with steer(policy, scorer, cfg, unnormalize=unnorm):
-            steered = rollout(policy, pre, post, seed, steps=7)[:, -1]
-        tgt, obs = torch.tensor(target), torch.tensor(obstacle)
-        rows.append(
-            (
-                (base - tgt).norm(dim=-1).mean().item(),
-                (steered - tgt).norm(dim=-1).mean().item(),
-                (base - obs).norm(dim=-1).mean().item(),
-                (steered - obs).norm(dim=-1).mean().item(),
+        obstacle = base.mean(0)
+        tgt = torch.tensor(TARGET)
+        ends = {"none": base}
+        for rule in RULES:
+            scorer = end_point_scorer(TARGET, obstacle.tolist(), unnorm, sigma=sigma)
+            with steer(policy, scorer, GuidanceConfig(rule=rule, repeats=1), unnormalize=unnorm):
+                ends[rule] = rollout(policy, pre, post, seed, steps=7)[:, -1]
+        for name, a in ends.items():
+            out[name].append(
+                ((a - tgt).norm(dim=-1).mean().item(), (a - obstacle).norm(dim=-1).mean().item())
             )
-        )
-    return torch.tensor(rows)
+    return {name: torch.tensor(rows) for name, rows in out.items()}  # (seeds, 2)
 
 
-@pytest.mark.parametrize("scheduler", ["DDPM", "DDIM"])
-def test_positive_guidance_moves_the_actions_to_the_target(scheduler):
-    cfg = GuidanceConfig(rule="positive", scale=1.0, repeats=1)
-    d = guided_minus_unguided(cfg, [1.5, 2.5], [-1.5, -0.5], range(4), scheduler)
-    print(scheduler, d)
-    assert (d[:, 1] < d[:, 0] - 0.5).all()
+@pytest.mark.parametrize("rule", RULES)
+def test_every_rule_moves_the_chunk_end_to_the_target(rule):
+    # measured (DDPM, sigma 1, 4 seeds): unguided 2.6-3.5 from the target, every rule 0.4-0.9
+    d = end_distances("DDPM", 1.0)
+    assert (d[rule][:, 0] < d["none"][:, 0] - 1.5).all(), d
 
 
-@pytest.mark.parametrize("rule", ["ldmg", "additive"])
-def test_obstacle_rules_move_the_actions_away_from_the_obstacle(rule):
-    cfg = GuidanceConfig(rule=rule, scale=1.0, repeats=1)
-    d = guided_minus_unguided(cfg, [1.5, 2.5], [0.0, 1.0], range(4))
-    print(rule, d)
-    assert (d[:, 3] > d[:, 2] + 0.1).all()
-    assert (d[:, 1] < d[:, 0]).all()
+@pytest.mark.parametrize("rule", ["additive", "perp_neg"])
+def test_repelling_rules_end_farther_from_the_obstacle_than_positive_guidance(rule):
+    # measured: additive 0.56-0.91, perp_neg 0.37-0.66 farther than positive-only guidance
+    d = end_distances("DDPM", 1.0)
+    assert (d[rule][:, 1] > d["positive"][:, 1] + 0.25).all(), d
+
+
+def test_ldmg_far_from_the_obstacle_is_positive_guidance():
+    # LDMG's modulation tends to the identity as d_j grows (Gamma -> inf): at the target the
+    # chunk end is far from the obstacle, and LDMG ends where positive guidance does
+    # (measured: within 0.16 of it in distance to the obstacle and to the target).
+    d = end_distances("DDPM", 1.0)
+    assert (d["ldmg"] - d["positive"]).abs().max() < 0.3, d
+
+
+def test_ddim_policy_moves_to_the_target():
+    # LeRobot's DDIM clips x0 but steps with the (guided) eps: a gradient large against
+    # the clip range (sigma 1 here) overshoots, so a milder scorer (sigma 16); measured:
+    # 0.7-1.9 closer than unguided over the 4 seeds.
+    d = end_distances("DDIM", 16.0)
+    assert (d["positive"][:, 0] < d["none"][:, 0] - 0.5).all(), d
 
 
 def test_refusals():
