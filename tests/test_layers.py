@@ -92,3 +92,11 @@ def test_method_side_imports_nothing_else_and_harness_no_benchmark():
     assert not edges.get("harness", set()) & BENCHMARKS, edges.get("harness")
     for b in BENCHMARKS:
         assert not edges.get(b, set()) & (BENCHMARKS - {b}), (b, edges.get(b))
+
+
+def test_the_lerobot_integration_imports_only_the_method_side():
+    edges = _edges()
+    assert "lerobot" in {p.name for p in ROOT.iterdir()}, "src/ldmg/lerobot moved"
+    assert edges.get("lerobot", set()) <= METHOD_SIDE, edges.get("lerobot")
+    for part in (*METHOD_SIDE, "harness", "models", "training"):
+        assert "lerobot" not in edges.get(part, set()), part
