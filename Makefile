@@ -35,7 +35,7 @@ test: $(STAMP)
 lerobot-venv: $(LEROBOT_STAMP)
 
 $(LEROBOT_STAMP): pyproject.toml
-	@echo "make test: building the LeRobot test environment in $(LEROBOT_VENV) (once: about 3.6 GB download, 6 GB disk, 15 min; skip with LDMG_SKIP_LEROBOT=1)"
+	@echo "make test: building the LeRobot test environment in $(LEROBOT_VENV) (once: about 1.5 GB download, 5.2 GB disk, 11-21 min measured; skip with LDMG_SKIP_LEROBOT=1)"
 	@test -n "$(LEROBOT_PY)" || { echo "make test: no Python 3.12 found for the LeRobot tests: set LEROBOT_PY=/path/to/python3.12, or LDMG_SKIP_LEROBOT=1"; exit 1; }
 	test -x $(LEROBOT_VENV)/bin/python || $(LEROBOT_PY) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/pip install --quiet --upgrade pip
