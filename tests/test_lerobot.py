@@ -258,6 +258,27 @@ def test_ddim_policy_moves_to_the_target():
     assert (d["positive"][:, 0] < d["none"][:, 0] - 0.5).all(), d
 
 
+def test_ddim_strong_gradient_overshoots_and_max_grad_norm_fixes_it():
+    # sigma 1 under DDIM: every seed ends farther from the target than unguided (measured
+    # +0.2 to +2.5); clipping g to norm 1 brings every seed closer (measured 0.33 to 2.0).
+    far, clipped = [], []
+    for seed in range(4):
+        policy, pre, post = tiny("DDIM", seed=seed, n_action_steps=7)
+        unnorm = action_unnormalizer(post)
+        base = rollout(policy, pre, post, seed, steps=7)[:, -1]
+        scorer = end_point_scorer(TARGET, base.mean(0).tolist(), unnorm, sigma=1.0)
+        dist = []
+        for clip in (None, 1.0):
+            cfg = GuidanceConfig(rule="positive", repeats=1, max_grad_norm=clip)
+            with steer(policy, scorer, cfg, unnormalize=unnorm):
+                a = rollout(policy, pre, post, seed, steps=7)[:, -1]
+            dist.append((a - torch.tensor(TARGET)).norm(dim=-1).mean().item())
+        d0 = (base - torch.tensor(TARGET)).norm(dim=-1).mean().item()
+        far.append(dist[0] - d0)
+        clipped.append(d0 - dist[1])
+    assert min(far) > 0.1 and min(clipped) > 0.2, (far, clipped)
+
+
 def test_refusals():
     policy, _, _ = tiny()
     with pytest.raises(ValueError, match="strategy"):
