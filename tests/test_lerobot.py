@@ -1,0 +1,321 @@
+"""ldmg.lerobot: steering a LeRobot DiffusionPolicy through its own select_action.
+
+Runs in the LeRobot environment (Python >= 3.12, ``make test-lerobot``); skipped where
+lerobot is not installed (the main .venv). The policies are tiny, randomly initialised,
+on a state-only config (robot state + environment state, no images).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("lerobot")
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.diffusion.processor_diffusion import (
+    make_diffusion_pre_post_processors,
+)
+
+from ldmg import GuidanceConfig, GuidedDDIMSampler, LatentDynamicsScorer
+from ldmg.lerobot import LeRobotCond, action_unnormalizer, load_policy, steer
+
+ROOT = Path(__file__).resolve().parents[1]
+STATE, ENV, DA = 3, 4, 2
+STATS = {
+    "observation.state": {"min": torch.full((STATE,), -1.0), "max": torch.full((STATE,), 1.0)},
+    "observation.environment_state": {"min": torch.zeros(ENV), "max": torch.full((ENV,), 2.0)},
+    "action": {"min": torch.tensor([-2.0, -1.0]), "max": torch.tensor([2.0, 3.0])},
+}
+
+
+def tiny(scheduler: str = "DDPM", seed: int = 0, n_action_steps: int = 4):
+    """A random tiny DiffusionPolicy (horizon 8, UNet 16/32) and its pre/postprocessors."""
+    torch.manual_seed(seed)
+    cfg = DiffusionConfig(
+        input_features={
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE,)),
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(DA,))},
+        n_obs_steps=2,
+        horizon=8,
+        n_action_steps=n_action_steps,
+        down_dims=(16, 32),
+        kernel_size=3,
+        n_groups=4,
+        diffusion_step_embed_dim=16,
+        noise_scheduler_type=scheduler,
+        num_inference_steps=10,
+        device="cpu",
+    )
+    policy = DiffusionPolicy(cfg).eval()
+    pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=STATS)
+    return policy, pre, post
+
+
+def observation(b: int, t: int) -> dict:
+    g = torch.Generator().manual_seed(1000 + t)
+    return {
+        "observation.state": torch.rand(b, STATE, generator=g) * 2 - 1,
+        "observation.environment_state": torch.rand(b, ENV, generator=g) * 2,
+    }
+
+
+def rollout(policy, pre, post, seed: int, steps: int = 8, b: int = 3) -> torch.Tensor:
+    """``steps`` select_action calls from a fixed observation stream: (B, steps, Da) in
+    action units (LeRobot's pre- and postprocessor around the policy)."""
+    torch.manual_seed(seed)
+    policy.reset()
+    out = []
+    for t in range(steps):
+        out.append(post(policy.select_action(pre(observation(b, t)))))
+    return torch.stack(out, dim=1)
+
+
+class NeverCalled:
+    def __call__(self, x, k, cond):
+        raise AssertionError("an unguided steering called the scorer")
+
+
+def end_point_scorer(target, obstacle, unnormalize, sigma: float = 1.0):
+    """Analytic scorer: the last action of the chunk in action units, to a target point
+    (d+) and an obstacle point (d_1), squared distances over sigma."""
+
+    def last_action(z_t, x, k):
+        return unnormalize(x)[:, -1]
+
+    return LatentDynamicsScorer(
+        last_action,
+        positives=torch.tensor([target]),
+        obstacles=[torch.tensor([obstacle])],
+        sigma=sigma,
+    )
+
+
+@pytest.mark.parametrize("scheduler", ["DDPM", "DDIM"])
+@pytest.mark.parametrize(
+    "cfg",
+    [GuidanceConfig(rule="ldmg", scale=0.0, repeats=1), GuidanceConfig(rule="none", repeats=1)],
+    ids=["s0", "none"],
+)
+def test_unguided_steering_is_bit_identical_to_lerobot(scheduler, cfg):
+    policy, pre, post = tiny(scheduler)
+    for seed in (0, 1):
+        ref = rollout(policy, pre, post, seed)
+        with steer(policy, NeverCalled(), cfg) as st:
+            steered = rollout(policy, pre, post, seed)
+        after = rollout(policy, pre, post, seed)
+        assert torch.equal(steered, ref)
+        assert torch.equal(after, ref)
+        assert st.scorer_calls == 0 and st.denoiser_calls == 2 * 10  # 2 chunks x 10 steps
+
+
+def test_leaving_restores_the_policy():
+    policy, _, _ = tiny("DDIM")
+    sched, unet = policy.diffusion.noise_scheduler, policy.diffusion.unet
+    keys = list(policy.state_dict())
+    with steer(policy, NeverCalled(), GuidanceConfig(rule="none", repeats=3)):
+        assert policy.diffusion.noise_scheduler is not sched
+        assert list(policy.state_dict()) == keys
+    assert policy.diffusion.noise_scheduler is sched and policy.diffusion.unet is unet
+    assert not unet._forward_hooks
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        GuidanceConfig(rule="ldmg", scale=1.5, repeats=2, repeat_mode="same_k"),
+        GuidanceConfig(rule="additive", scale=2.0, repeats=3, repeat_mode="renoise"),
+        GuidanceConfig(rule="perp_neg", scale=1.0, repeats=1, start=0.2, stop=0.7),
+        GuidanceConfig(rule="ldmg", scale=3.0, repeats=2, max_grad_norm=0.5),
+    ],
+    ids=["same_k", "renoise", "window", "clip"],
+)
+def test_steered_ddim_policy_equals_ldmg_sampler(cfg):
+    """With LeRobot's DDIM scheduler (100 train steps, 10 inference, squaredcos_cap_v2, clip
+    1: ldmg's default schedule) the steered loop is ldmg's GuidedDDIMSampler on its UNet."""
+    policy, _, post = tiny("DDIM")
+    model = policy.diffusion
+    unnorm = action_unnormalizer(post)
+    scorer = end_point_scorer([1.5, 2.0], [0.0, 1.0], unnorm)
+    b = 4
+    state = torch.rand(b, 2, STATE + ENV, generator=torch.Generator().manual_seed(3))
+    gc = state.flatten(1)
+    noise = torch.randn(b, 8, DA, generator=torch.Generator().manual_seed(4))
+
+    def unet(x, k, cond):
+        return model.unet(x, k, global_cond=cond.global_cond)
+
+    cond = LeRobotCond(gc, 2, STATE, unnorm)
+    torch.manual_seed(5)
+    want = GuidedDDIMSampler(guidance=cfg).sample(unet, cond, noise.shape, scorer, x_init=noise)
+    with steer(policy, scorer, cfg, unnormalize=unnorm) as st, torch.no_grad():
+        torch.manual_seed(5)
+        got = model.conditional_sample(b, global_cond=gc, noise=noise)
+    assert torch.allclose(got, want.actions, atol=1e-6, rtol=0)
+    assert st.denoiser_calls == want.denoiser_calls
+    assert st.scorer_calls == want.scorer_calls
+
+
+def test_the_scorer_sees_normalised_chunks_and_lerobots_cond():
+    policy, pre, post = tiny("DDIM")
+    seen = []
+    inner = end_point_scorer([0.0, 0.0], [1.0, 1.0], action_unnormalizer(post))
+
+    def spy(x, k, cond):
+        seen.append((x.detach().clone(), k.clone(), cond))
+        return inner(x, k, cond)
+
+    obs = pre(observation(2, 0))
+    with steer(policy, spy, GuidanceConfig(rule="ldmg", repeats=1), action_unnormalizer(post)):
+        torch.manual_seed(0)
+        policy.select_action(obs)
+    assert len(seen) == 10
+    x, k, cond = seen[-1]
+    assert x.shape == (2, 8, DA) and k.tolist() == [0, 0]
+    assert isinstance(cond, LeRobotCond)
+    # the queue holds the first observation twice: the state part of the conditioning
+    assert torch.equal(cond.state, obs["observation.state"][:, None].expand(2, 2, STATE))
+    assert torch.allclose(cond.actions(x), post(x))
+
+
+def test_action_unnormalizer_is_the_postprocessor_and_differentiable():
+    _, _, post = tiny()
+    unnorm = action_unnormalizer(post)
+    x = (torch.rand(5, 8, DA) * 2 - 1).requires_grad_(True)
+    y = unnorm(x)
+    assert torch.allclose(y, post(x.detach()))
+    y.sum().backward()
+    assert torch.allclose(x.grad[0, 0], torch.tensor([2.0, 2.0]))  # (max - min) / 2
+
+
+TARGET = [1.5, 2.5]
+RULES = ("positive", "additive", "perp_neg", "ldmg")
+
+
+@functools.cache
+def end_distances(scheduler: str, sigma: float, seeds: tuple[int, ...] = (0, 1, 2, 3)) -> dict:
+    """Per seed (a fresh random policy each), the mean distance of the executed chunk's last
+    action (7 actions: the chunk from the current observation on) to the target and to the
+    obstacle, unguided ("none") and steered by each rule at s = 1, M = 1. The obstacle sits
+    where that policy's unguided chunks end (their mean), the target away from it."""
+    out = {name: [] for name in ("none", *RULES)}
+    for seed in seeds:
+        policy, pre, post = tiny(scheduler, seed=seed, n_action_steps=7)
+        unnorm = action_unnormalizer(post)
+        base = rollout(policy, pre, post, seed, steps=7)[:, -1]
+        obstacle = base.mean(0)
+        tgt = torch.tensor(TARGET)
+        ends = {"none": base}
+        for rule in RULES:
+            scorer = end_point_scorer(TARGET, obstacle.tolist(), unnorm, sigma=sigma)
+            with steer(policy, scorer, GuidanceConfig(rule=rule, repeats=1), unnormalize=unnorm):
+                ends[rule] = rollout(policy, pre, post, seed, steps=7)[:, -1]
+        for name, a in ends.items():
+            out[name].append(
+                ((a - tgt).norm(dim=-1).mean().item(), (a - obstacle).norm(dim=-1).mean().item())
+            )
+    return {name: torch.tensor(rows) for name, rows in out.items()}  # (seeds, 2)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_every_rule_moves_the_chunk_end_to_the_target(rule):
+    # measured (DDPM, sigma 1, 4 seeds): unguided 2.6-3.5 from the target, every rule 0.4-0.9
+    d = end_distances("DDPM", 1.0)
+    assert (d[rule][:, 0] < d["none"][:, 0] - 1.5).all(), d
+
+
+@pytest.mark.parametrize("rule", ["additive", "perp_neg"])
+def test_repelling_rules_end_farther_from_the_obstacle_than_positive_guidance(rule):
+    # measured: additive 0.56-0.91, perp_neg 0.37-0.66 farther than positive-only guidance
+    d = end_distances("DDPM", 1.0)
+    assert (d[rule][:, 1] > d["positive"][:, 1] + 0.25).all(), d
+
+
+def test_ldmg_far_from_the_obstacle_is_positive_guidance():
+    # LDMG's modulation tends to the identity as d_j grows (Gamma -> inf): at the target the
+    # chunk end is far from the obstacle, and LDMG ends where positive guidance does
+    # (measured: within 0.16 of it in distance to the obstacle and to the target).
+    d = end_distances("DDPM", 1.0)
+    assert (d["ldmg"] - d["positive"]).abs().max() < 0.3, d
+
+
+def test_ddim_policy_moves_to_the_target():
+    # LeRobot's DDIM clips x0 but steps with the (guided) eps: a gradient large against
+    # the clip range (sigma 1 here) overshoots, so a milder scorer (sigma 16); measured:
+    # 0.7-1.9 closer than unguided over the 4 seeds.
+    d = end_distances("DDIM", 16.0)
+    assert (d["positive"][:, 0] < d["none"][:, 0] - 0.5).all(), d
+
+
+def test_ddim_strong_gradient_overshoots_and_max_grad_norm_fixes_it():
+    # sigma 1 under DDIM: every seed ends farther from the target than unguided (measured
+    # +0.2 to +2.5); clipping g to norm 1 brings every seed closer (measured 0.33 to 2.0).
+    far, clipped = [], []
+    for seed in range(4):
+        policy, pre, post = tiny("DDIM", seed=seed, n_action_steps=7)
+        unnorm = action_unnormalizer(post)
+        base = rollout(policy, pre, post, seed, steps=7)[:, -1]
+        scorer = end_point_scorer(TARGET, base.mean(0).tolist(), unnorm, sigma=1.0)
+        dist = []
+        for clip in (None, 1.0):
+            cfg = GuidanceConfig(rule="positive", repeats=1, max_grad_norm=clip)
+            with steer(policy, scorer, cfg, unnormalize=unnorm):
+                a = rollout(policy, pre, post, seed, steps=7)[:, -1]
+            dist.append((a - torch.tensor(TARGET)).norm(dim=-1).mean().item())
+        d0 = (base - torch.tensor(TARGET)).norm(dim=-1).mean().item()
+        far.append(dist[0] - d0)
+        clipped.append(d0 - dist[1])
+    assert min(far) > 0.1 and min(clipped) > 0.2, (far, clipped)
+
+
+def test_refusals():
+    policy, _, _ = tiny()
+    with pytest.raises(ValueError, match="strategy"):
+        steer(policy, NeverCalled(), GuidanceConfig(strategy="best_of_n"))
+    with pytest.raises(ValueError, match="needs a scorer"):
+        steer(policy, None, GuidanceConfig(rule="ldmg", scale=1.0))
+    with pytest.raises(ValueError, match="DiffusionPolicy"):
+        steer(object(), None, GuidanceConfig(rule="none"))
+    with (
+        steer(policy, None, GuidanceConfig(rule="none")),
+        pytest.raises(ValueError, match="already"),
+    ):
+        steer(policy, None, GuidanceConfig(rule="none")).attach()
+    cfg = policy.config
+    cfg.prediction_type = "sample"
+    with pytest.raises(ValueError, match="prediction_type"):
+        steer(DiffusionPolicy(cfg), None, GuidanceConfig(rule="none"))
+
+
+def test_load_policy_round_trip(tmp_path):
+    policy, pre, post = tiny("DDIM")
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded, pre2, post2 = load_policy(tmp_path)
+    assert torch.equal(rollout(loaded, pre2, post2, 0), rollout(policy, pre, post, 0))
+    with pytest.raises(ValueError, match=r"config\.json"):
+        load_policy(tmp_path / "missing")
+
+
+def test_readme_steer_a_lerobot_policy_example_runs():
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Steer a LeRobot policy", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    assert "steered closer to the target: True" in out.stdout
