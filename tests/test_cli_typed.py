@@ -183,3 +183,92 @@ def test_help(capsys, name, flags):
     out = capsys.readouterr().out
     for flag in flags:
         assert flag in out
+
+
+# -- ldmg train ----------------------------------------------------------------------------
+def test_train_defaults_are_the_configs_and_flags_override():
+    from ldmg.cubes import train_cli
+    from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
+
+    p, c = train_cli.parse(["policy"]), train_cli.parse(["classifier"])
+    assert p.train == TrainPolicyConfig() and c.train == TrainClassifierConfig()
+    assert (p.resume, p.config, c.resume) == (False, None, False)
+    p = train_cli.parse(["policy", "--steps", "7", "--kernel-size", "3", "--resume"])
+    assert (p.train.steps, p.train.policy.kernel_size, p.resume) == (7, 3, True)
+
+
+def test_train_keeps_the_old_spellings():
+    """The two command lines of the running DynaGuide-protocol trainings, and every old
+    flag whose generated name differs."""
+    import dataclasses
+
+    from ldmg.cubes import train_cli
+    from ldmg.cubes.protocol import apply_protocol
+    from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
+
+    common = "--protocol dynaguide --data D --out O --lr 1e-3 --warmup-steps 500 --eval-every"
+    common += " 1000 --checkpoint-every 1000 --seed 0 --threads 1 --no-progress"
+    pol = "policy --steps 10000 --batch-size 128 --down-dims 32,64,128 " + common
+    clf = "classifier --steps 15000 --batch-size 256 --hidden-dim 512 --val-windows 10000 "
+    p, c = train_cli.build_config(pol.split()), train_cli.build_config((clf + common).split())
+    same = {"data": "D", "out": "O", "lr": 1e-3, "warmup_steps": 500, "eval_every": 1000}
+    same |= {"checkpoint_every": 1000, "seed": 0, "num_threads": 1, "progress": False}
+    base = apply_protocol(TrainPolicyConfig(), "dynaguide")
+    policy = dataclasses.replace(base.policy, down_dims=(32, 64, 128))
+    assert p == dataclasses.replace(base, **same, steps=10000, batch_size=128, policy=policy)
+    base = apply_protocol(TrainClassifierConfig(), "dynaguide")
+    model = dataclasses.replace(base.classifier, hidden_dim=512)
+    expected = dataclasses.replace(
+        base, **same, steps=15000, batch_size=256, val_windows=10000, classifier=model
+    )
+    assert c == expected
+    c = train_cli.build_config("classifier --no-k --obs-only --no-ema --loss ce".split())
+    assert (c.classifier.use_k, c.classifier.use_chunk, c.use_ema, c.classifier.loss) == (
+        False,
+        False,
+        False,
+        "ce",
+    )
+    p = train_cli.build_config("policy --no-ema --threads 3 --down-dims 16 32".split())
+    assert (p.use_ema, p.num_threads, p.policy.down_dims) == (False, 3, (16, 32))
+    assert train_cli.build_config(["policy", "--down-dims=16,32"]).policy.down_dims == (16, 32)
+
+
+def test_train_config_file_then_protocol_then_flags(tmp_path):
+    from ldmg.cubes import train_cli
+    from ldmg.training.config import TrainClassifierConfig
+
+    cfg = TrainClassifierConfig(steps=11, patience=3)
+    (tmp_path / "c.json").write_text(json.dumps(cfg.to_dict()))
+    argv = ["classifier", "--config", str(tmp_path / "c.json"), "--protocol", "dynaguide"]
+    c = train_cli.build_config([*argv, "--patience", "5"])
+    assert (c.steps, c.patience, c.classifier.loss, c.protocol) == (
+        11,
+        5,
+        "softmax_ce",
+        "dynaguide",
+    )
+    assert train_cli.build_config(argv[:3]) == cfg
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["policy", "--lr", "-1"], "--lr: lr must be"),
+        (["policy", "--steps", "x"], "--steps"),
+        (["classifier", "--loss", "bad"], "--loss: loss must be one of"),
+        (["policy", "--obs-only"], "--obs-only"),
+        (["policy", "--protocol", "nope"], "--protocol: invalid choice"),
+        (["policy", "--down-dims", "32,64,x"], "--down-dims"),
+        (["nope"], "choose policy or classifier"),
+        (["policy", "--config", "/no/such.json"], "--config"),
+    ],
+)
+def test_train_errors_are_one_line(capsys, flags, needle):
+    assert cli.main(["train", *flags]) == 2
+    _one_line(capsys, "ldmg train", needle)
+
+
+def test_train_resume_without_a_checkpoint_is_one_line(tmp_path, capsys):
+    assert cli.main(["train", "policy", "--out", str(tmp_path / "r"), "--resume"]) == 2
+    _one_line(capsys, "ldmg train", "--resume")

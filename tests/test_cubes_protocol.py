@@ -3,7 +3,6 @@ protocols existed, and each DynaGuide choice does what the reference says."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import inspect
@@ -406,20 +405,16 @@ def test_classifier_without_k_ignores_k():
 def test_train_protocol_flag_sets_the_model_choices():
     from ldmg.cubes import train_cli as cli
 
-    parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
-    pol = cli.build_config(parser.parse_args(["policy", "--protocol", "dynaguide"]))
+    pol = cli.build_config(["policy", "--protocol", "dynaguide"])
     assert (pol.policy.chunk_start, pol.policy.action_start, pol.protocol) == (-1, 1, "dynaguide")
-    clf = cli.build_config(parser.parse_args(["classifier", "--protocol", "dynaguide"]))
+    clf = cli.build_config(["classifier", "--protocol", "dynaguide"])
     c = clf.classifier
     assert (c.chunk_start, c.use_k, c.loss, clf.protocol) == (0, False, "softmax_ce", "dynaguide")
     assert clf.to_dict()["protocol"] == "dynaguide"  # recorded in every checkpoint's config
     # explicit flags win over the protocol
-    ce = cli.build_config(
-        parser.parse_args(["classifier", "--protocol", "dynaguide", "--loss", "ce"])
-    )
+    ce = cli.build_config(["classifier", "--protocol", "dynaguide", "--loss", "ce"])
     assert ce.classifier.loss == "ce" and not ce.classifier.use_k
-    plain = cli.build_config(parser.parse_args(["classifier"]))
+    plain = cli.build_config(["classifier"])
     assert plain.protocol is None and plain.classifier == dataclasses.replace(
         plain.classifier, **LDMG.classifier_overrides()
     )

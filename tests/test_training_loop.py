@@ -3,7 +3,6 @@ same result, configs are validated, and the CLI trains on a real (tiny) CubeTouc
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 
@@ -185,27 +184,22 @@ def test_cli_trains_on_a_tiny_store(tmp_path, capsys):
 
     store = tmp_path / "cubes.zarr"
     collect(store, 16, seed=3, workers=1, shard_size=16, progress=False, paths_png=None)
-    parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
     common = ["--data", str(store), "--steps", "10", "--batch-size", "16", "--log-every", "5"]
     common += ["--checkpoint-every", "5", "--eval-every", "5", "--val-fraction", "0.25"]
     common += ["--val-windows", "64", "--no-progress"]
-    args = parser.parse_args(
-        ["policy", "--out", str(tmp_path / "p"), "--down-dims", "16,32", *common]
-    )
+    args = cli.parse(["policy", "--out", str(tmp_path / "p"), "--down-dims", "16,32", *common])
     assert cli.main(args) == 0
     policy = load_policy(tmp_path / "p" / "model")
     assert policy.config.down_dims == (16, 32)
     info = _rows(tmp_path / "p", "info")[0]
     assert info["val_layouts"] == 1 and info["train_layouts"] == 3  # disjoint layouts
-    args = parser.parse_args(
-        ["classifier", "--out", str(tmp_path / "c"), "--loss", "softmax_ce", *common]
-    )
+    args = cli.parse(["classifier", "--out", str(tmp_path / "c"), "--loss", "softmax_ce", *common])
     assert cli.main(args) == 0
     assert load_classifier(tmp_path / "c" / "model").config.loss == "softmax_ce"
-    bad = parser.parse_args(["policy", "--out", str(tmp_path / "p"), "--lr", "-1", *common])
-    assert cli.main(bad) == 2
-    assert "lr must be" in capsys.readouterr().err
+    from ldmg import cli as top
+
+    assert top.main(["train", "policy", "--out", str(tmp_path / "p"), "--lr", "-1", *common]) == 2
+    assert "--lr: lr must be" in capsys.readouterr().err
 
 
 def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
@@ -213,8 +207,6 @@ def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
     from ldmg.models import default_classifier_path, default_policy_path
     from ldmg.models.io import read_config
 
-    parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
     # Fields added after the shipped checkpoints were trained, at the values they trained with.
     added = {
         "policy": {"chunk_start": 0, "action_start": 0},
@@ -224,10 +216,13 @@ def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
         ("policy", default_policy_path()),
         ("classifier", default_classifier_path("softmax_ce")),
     ):
-        args = parser.parse_args([what, "--config", str(path / "config.json")])
-        cfg = cli.build_config(args)
+        cfg = cli.build_config([what, "--config", str(path / "config.json")])
         shipped = read_config(path)["extra"]["train_config"]
         expected = {**shipped, "protocol": None, what: {**shipped[what], **added[what]}}
         assert cfg.to_dict() == expected
-    args = parser.parse_args(["classifier", "--config", str(path / "config.json"), "--steps", "7"])
-    assert cli.build_config(args).steps == 7
+    assert (
+        cli.build_config(
+            ["classifier", "--config", str(path / "config.json"), "--steps", "7"]
+        ).steps
+        == 7
+    )

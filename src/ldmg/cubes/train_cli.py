@@ -1,10 +1,18 @@
 """``ldmg train policy|classifier``: train the base policy or a classifier on a CubeTouch store.
 
-A run directory that already holds a checkpoint is resumed (the config must match);
-``--resume`` insists on that. ``--config`` starts from a saved training config (a run's
-``config.json``, or a checkpoint's, e.g. the shipped ones); ``--protocol NAME`` then sets the
-model's protocol choices (``ldmg`` or ``dynaguide``, see ``docs/cubes.md``); flags given on
-the command line override both.
+The flags are generated (tyro, docs/cli.md) from the training configs,
+:class:`~ldmg.training.config.TrainPolicyConfig` / ``TrainClassifierConfig`` and the model
+configs inside them (``--down-dims``, ``--hidden-dim``, ``--loss``, ...): every field is a
+flag, declared once, in its config. A run directory that already holds a checkpoint is
+resumed (the config must match); ``--resume`` insists on that. ``--config`` starts from a
+saved training config (a run's ``config.json``, or a checkpoint's, e.g. the shipped ones);
+``--protocol NAME`` then sets the model's protocol choices (``ldmg`` or ``dynaguide``, see
+``docs/cubes.md``); flags given on the command line override both.
+
+Kept spellings of the earlier command line: ``--threads N`` (``--num-threads``),
+``--no-ema`` (``--no-use-ema``), ``--down-dims 32,64,128`` (also ``--down-dims 32 64 128``;
+``--eval-ks`` likewise), and for the classifier ``--no-k`` (``--no-use-k``) and
+``--obs-only`` (``--no-use-chunk``).
 
 Examples::
 
@@ -16,129 +24,105 @@ Examples::
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
-import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ldmg.cubes.protocol import PROTOCOLS, apply_protocol
+from ldmg.harness.cli import CliError, legacy_argv, option_value, parse_typed, read_config_arg
 from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
 
-# flag -> training-config field (common to both commands)
-_COMMON = {
-    "data": str,
-    "out": str,
-    "steps": int,
-    "batch_size": int,
-    "lr": float,
-    "warmup_steps": int,
-    "weight_decay": float,
-    "seed": int,
-    "val_fraction": float,
-    "split_seed": int,
-    "max_episodes": int,
-    "log_every": int,
-    "eval_every": int,
-    "checkpoint_every": int,
-    "num_threads": int,
+_COMMON_ALIASES = {"--threads": "--num-threads", "--no-ema": "--no-use-ema"}
+ALIASES: dict[str, dict[str, str]] = {
+    "policy": dict(_COMMON_ALIASES),
+    "classifier": {**_COMMON_ALIASES, "--no-k": "--no-use-k", "--obs-only": "--no-use-chunk"},
 }
+COMMA_LISTS = ("--down-dims", "--eval-ks")
 
 
-def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(v) for v in text.replace(",", " ").split())
+@dataclass(frozen=True)
+class TrainPolicyCommand:
+    """Train the base diffusion policy (the run directory is --out; a directory holding a
+    checkpoint is resumed). --config FILE.json starts from a training config (a run's or a
+    checkpoint's config.json); --protocol NAME sets the model's protocol choices; flags
+    given as well override both."""
+
+    train: TrainPolicyConfig = field(default_factory=TrainPolicyConfig)
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+    config: Path | None = None
+    """a training config JSON to start from (a run's or a checkpoint's config.json)"""
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="a training config JSON to start from (a run's config.json)")
-    p.add_argument(
-        "--protocol",
-        choices=sorted(PROTOCOLS),
-        default=None,
-        help="set the model's protocol choices (chunk alignment; classifier: k input, loss)",
-    )
-    for name, typ in _COMMON.items():
-        p.add_argument("--" + name.replace("_", "-"), type=typ, default=None)
-    p.add_argument("--threads", dest="num_threads", type=int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--no-ema", action="store_true", default=None, help="no EMA weights")
-    p.add_argument("--resume", action="store_true", help="fail unless --out holds a checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+@dataclass(frozen=True)
+class TrainClassifierCommand:
+    """Train the noise-augmented 4-way classifier (the run directory is --out; a directory
+    holding a checkpoint is resumed). --config FILE.json starts from a training config (a
+    run's or a checkpoint's config.json); --protocol NAME sets the model's protocol choices;
+    flags given as well override both."""
+
+    train: TrainClassifierConfig = field(default_factory=TrainClassifierConfig)
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+    config: Path | None = None
+    """a training config JSON to start from (a run's or a checkpoint's config.json)"""
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="what", metavar="{policy,classifier}", required=True)
-    p = sub.add_parser("policy", help="the base diffusion policy")
-    _add_common(p)
-    p.add_argument("--down-dims", type=_ints, default=None, help="UNet widths, e.g. 32,64,128")
-    p.add_argument("--n-action-steps", type=int, default=None, help="executed actions (1..16)")
-    p.add_argument("--obs-type", choices=("state", "image"), default=None)
-    p.add_argument("--step-embed-dim", type=int, default=None)
-    p.add_argument("--val-windows", type=int, default=None)
-
-    c = sub.add_parser("classifier", help="the noise-augmented 4-way classifier")
-    _add_common(c)
-    c.add_argument("--loss", choices=("ce", "softmax_ce"), default=None)
-    c.add_argument("--hidden-dim", type=int, default=None)
-    c.add_argument("--n-layers", type=int, default=None)
-    c.add_argument("--no-k", action="store_true", default=None, help="no noise-level input")
-    c.add_argument(
-        "--obs-only", action="store_true", default=None, help="the obs-only baseline (no chunk)"
-    )
-    c.add_argument("--patience", type=int, default=None)
-    c.add_argument("--val-windows", type=int, default=None)
+COMMANDS: dict[str, tuple[type, type]] = {
+    "policy": (TrainPolicyCommand, TrainPolicyConfig),
+    "classifier": (TrainClassifierCommand, TrainClassifierConfig),
+}
+USAGE = "usage: ldmg train {policy,classifier} [--help] [FLAGS]"
 
 
-def _overrides(args: argparse.Namespace, names: list[str]) -> dict[str, Any]:
-    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
-
-
-def build_config(args: argparse.Namespace) -> TrainPolicyConfig | TrainClassifierConfig:
-    cls = TrainPolicyConfig if args.what == "policy" else TrainClassifierConfig
-    base = cls()
-    if args.config:
-        data = json.loads(Path(args.config).read_text())
+def base_config(cfg_cls: type, argv: list[str]) -> Any:
+    """The defaults of the flags: ``cfg_cls()``, or the ``--config`` file's training config,
+    with ``--protocol``'s model choices applied."""
+    data, path = read_config_arg(argv)
+    base = cfg_cls()
+    if path is not None:
         if "kind" in data and "extra" in data:  # a checkpoint's config.json
-            data = data["extra"]["train_config"]
-        base = cls.from_dict(data)
-    if args.protocol:
-        base = apply_protocol(base, args.protocol)
-    top = _overrides(args, [*_COMMON, "val_windows", "patience"])
-    if args.no_ema:
-        top["use_ema"] = False
-    if args.no_progress:
-        top["progress"] = False
-    if args.what == "policy":
-        model = _overrides(args, ["down_dims", "n_action_steps", "obs_type", "step_embed_dim"])
-        if model:
-            top["policy"] = dataclasses.replace(base.policy, **model)
-    else:
-        model = _overrides(args, ["loss", "hidden_dim", "n_layers"])
-        if args.no_k:
-            model["use_k"] = False
-        if args.obs_only:
-            model["use_chunk"] = False
-        if model:
-            top["classifier"] = dataclasses.replace(base.classifier, **model)
-    return dataclasses.replace(base, **top)
+            data = data["extra"].get("train_config", {})
+        try:
+            base = cfg_cls.from_dict(data)
+        except (TypeError, ValueError) as err:
+            raise CliError(f"--config {path}: {err}") from None
+    protocol = option_value(argv, "--protocol")
+    if protocol is not None and protocol != "None":
+        if protocol not in PROTOCOLS:
+            choices = ", ".join(sorted(PROTOCOLS))
+            raise CliError(f"--protocol: invalid choice {protocol!r} (choose from {choices})")
+        base = apply_protocol(base, protocol)
+    return base
 
 
-def main(args: argparse.Namespace) -> int:
+def parse(argv: list[str], prog: str = "ldmg train") -> TrainPolicyCommand | TrainClassifierCommand:
+    """``ldmg train policy|classifier``'s options from ``argv`` (its first word picks)."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(f"{USAGE}\n\n{__doc__}")
+        raise SystemExit(0 if argv else 2)
+    what, rest = argv[0], argv[1:]
+    if what not in COMMANDS:
+        raise CliError(f"choose policy or classifier, got {what!r} ({USAGE})")
+    cmd_cls, cfg_cls = COMMANDS[what]
+    rest = legacy_argv(rest, ALIASES[what], COMMA_LISTS)
+    default = cmd_cls(train=base_config(cfg_cls, rest))
+    return parse_typed(cmd_cls, rest, f"{prog} {what}", default=default)
+
+
+def build_config(argv: list[str]) -> TrainPolicyConfig | TrainClassifierConfig:
+    """The training config ``ldmg train ARGV`` runs."""
+    return parse(argv).train
+
+
+def main(cmd: TrainPolicyCommand | TrainClassifierCommand) -> int:
     from ldmg.cubes.train import train_classifier, train_policy
 
-    try:
-        cfg = build_config(args)
-    except ValueError as err:
-        print(f"ldmg train {args.what}: {err}", file=sys.stderr)
-        return 2
-    if args.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
-        print(f"ldmg train {args.what}: --resume but {cfg.out} has no checkpoint", file=sys.stderr)
-        return 2
-    run = train_policy if args.what == "policy" else train_classifier
-    try:
-        summary = run(cfg)
-    except ValueError as err:
-        print(f"ldmg train {args.what}: {err}", file=sys.stderr)
-        return 2
+    cfg = cmd.train
+    if cmd.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
+        raise CliError(f"--resume but {cfg.out} has no checkpoint")
+    run = train_policy if isinstance(cmd, TrainPolicyCommand) else train_classifier
+    summary = run(cfg)
     print(json.dumps(summary, indent=2, sort_keys=True))
     return 0

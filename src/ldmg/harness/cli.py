@@ -40,6 +40,15 @@ def run_command(prog: str, main: Callable[..., Any], *args: Any) -> int:
 # flags given as well override the file. See docs/cli.md.
 
 
+def field_flag_prefix(message: str) -> str:
+    """A config's message ``"lr must be ..."`` as ``"--lr: lr must be ..."`` (the flag of
+    the field it names first); other messages unchanged."""
+    import re
+
+    m = re.match(r"([a-z][a-z0-9_]*)(\[\d+\])? must ", message)
+    return f"--{m.group(1).replace('_', '-')}: {message}" if m else message
+
+
 def _event_line(event: Any) -> str:
     """One line for a tyro parse-error event (tyro's hook API is internal: tyro is pinned to
     a minor series in pyproject.toml and tests/test_evaluation.py covers every case used)."""
@@ -52,8 +61,9 @@ def _event_line(event: Any) -> str:
             return str(arg)
 
     if isinstance(event, E.InstantiationFailure):  # a config's ValueError names its field
-        where = f"{flag(event.argument)}: " if event.argument is not None else ""
-        return f"{where}{event.message}"
+        if event.argument is not None:
+            return f"{flag(event.argument)}: {event.message}"
+        return field_flag_prefix(str(event.message))
     if isinstance(event, E.BadValue):
         return f"{flag(event.argument)}: {event.reason}"
     if isinstance(event, E.InvalidChoice):
@@ -183,3 +193,43 @@ def parse_with_config(cls: type, argv: list[str], prog: str, base: Any = None) -
     data, path = read_config_arg(argv)
     default = from_dict(cls() if base is None else base, data, f"--config {path}")
     return parse_typed(cls, argv, prog, default=default)
+
+
+def legacy_argv(
+    argv: list[str], aliases: dict[str, str] | None = None, comma_lists: tuple[str, ...] = ()
+) -> list[str]:
+    """``argv`` with the old spellings a generated command still accepts rewritten to its
+    flags: ``aliases`` maps an old flag to the generated one (``--threads`` ->
+    ``--num-threads``), and the value of a flag in ``comma_lists`` may be one comma-separated
+    token (``--down-dims 32,64,128`` -> ``--down-dims 32 64 128``)."""
+    aliases = aliases or {}
+    out: list[str] = []
+    split_next = False
+    for tok in argv:
+        if split_next and not tok.startswith("--"):
+            out.extend(v for v in tok.split(",") if v)
+            split_next = False
+            continue
+        split_next = False
+        name, eq, value = tok.partition("=")
+        name = aliases.get(name, name) if tok.startswith("--") else name
+        if name in comma_lists:
+            out.append(name)
+            if eq:
+                out.extend(v for v in value.split(",") if v)
+            else:
+                split_next = True
+            continue
+        out.append(name + eq + value)
+    return out
+
+
+def option_value(argv: list[str], flag: str) -> str | None:
+    """The value given to ``flag`` in ``argv`` (the last one), or None: for the options
+    whose value picks other options' defaults (``--protocol``) before the full parse."""
+    import argparse
+
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument(flag, default=None, nargs="?")
+    known, _ = pre.parse_known_args(argv)
+    return getattr(known, flag.lstrip("-").replace("-", "_"))
