@@ -222,14 +222,14 @@ def test_train_keeps_the_old_spellings():
         base, **same, steps=15000, batch_size=256, val_windows=10000, classifier=model
     )
     assert c == expected
-    c = train_cli.build_config("classifier --no-k --obs-only --no-ema --loss ce".split())
+    c = train_cli.build_config(["classifier", "--no-k", "--obs-only", "--no-ema", "--loss", "ce"])
     assert (c.classifier.use_k, c.classifier.use_chunk, c.use_ema, c.classifier.loss) == (
         False,
         False,
         False,
         "ce",
     )
-    p = train_cli.build_config("policy --no-ema --threads 3 --down-dims 16 32".split())
+    p = train_cli.build_config(["policy", "--no-ema", "--threads", "3", "--down-dims", "16", "32"])
     assert (p.use_ema, p.num_threads, p.policy.down_dims) == (False, 3, (16, 32))
     assert train_cli.build_config(["policy", "--down-dims=16,32"]).policy.down_dims == (16, 32)
 
@@ -272,3 +272,55 @@ def test_train_errors_are_one_line(capsys, flags, needle):
 def test_train_resume_without_a_checkpoint_is_one_line(tmp_path, capsys):
     assert cli.main(["train", "policy", "--out", str(tmp_path / "r"), "--resume"]) == 2
     _one_line(capsys, "ldmg train", "--resume")
+
+
+# -- ldmg conditions -----------------------------------------------------------------------
+def test_conditions_flags_config_and_errors(tmp_path, capsys):
+    import typing
+
+    from ldmg.cubes.constants import CUBE_NAMES
+    from ldmg.cubes.latent import cli_conditions as cc
+    from ldmg.cubes.latent.encoder import PHIS
+
+    d = cc.parse(["--layout", "diagonal"])
+    assert d == cc.ConditionsCommand(layout="diagonal")
+    assert (d.outcome, d.n, d.seed, d.tries, d.out, d.png, d.phi, d.encoder) == (
+        (),
+        20,
+        0,
+        10,
+        None,
+        None,
+        None,
+        None,
+    )
+    c = cc.parse(
+        [
+            "--layout",
+            "x",
+            "--outcome",
+            "blue",
+            "--outcome",
+            "red",
+            "--n",
+            "3",
+            "--phi",
+            "image",
+            "--out",
+            "o.json",
+        ]
+    )
+    assert (c.outcome, c.n, c.phi, c.out) == (("blue", "red"), 3, "image", Path("o.json"))
+    (tmp_path / "c.json").write_text(json.dumps({"layout": "diagonal", "n": 4, "outcome": ["red"]}))
+    c = cc.parse(["--config", str(tmp_path / "c.json"), "--seed", "2"])
+    assert (c.layout, c.n, c.outcome, c.seed) == ("diagonal", 4, ("red",), 2)
+    hints = typing.get_type_hints(cc.ConditionsCommand)
+    assert typing.get_args(typing.get_args(hints["outcome"])[0]) == CUBE_NAMES  # the choices
+    assert typing.get_args(typing.get_args(hints["phi"])[0]) == PHIS
+    for flags, needle in (
+        ([], "--layout"),
+        (["--layout", "x", "--n", "0"], "--n: n must be >= 1"),
+        (["--layout", "x", "--outcome", "pink"], "--outcome: invalid choice"),
+    ):
+        assert cli.main(["conditions", *flags]) == 2
+        _one_line(capsys, "ldmg conditions", needle)

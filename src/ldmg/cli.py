@@ -9,8 +9,9 @@ import sys
 
 from ldmg.harness.cli import run_command
 
-# name -> (module, help). A module provides ``add_arguments(parser)`` and ``main(args) -> int``,
-# or ``parse(argv, prog) -> config`` and ``main(config) -> int`` (a typed config, docs/cli.md).
+# name -> (module, help). A module provides ``parse(argv, prog) -> config`` and
+# ``main(config) -> int``: its options are a typed config (tyro, docs/cli.md). This parser
+# only picks the subcommand.
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("ldmg.cubes.collect", "collect scripted CubeTouch demonstrations"),
     "show": ("ldmg.cubes.show", "draw a layout (several jittered draws overlaid)"),
@@ -32,13 +33,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     name = argv[0]
     module = importlib.import_module(COMMANDS[name][0])
-    if hasattr(module, "parse"):  # generated from a typed config (tyro; docs/cli.md)
-        prog = f"ldmg {name}"
-        return run_command(prog, lambda: module.main(module.parse(argv[1:], prog)))
-    cmd_parser = argparse.ArgumentParser(prog=f"ldmg {name}", description=COMMANDS[name][1])
-    module.add_arguments(cmd_parser)
-    args = cmd_parser.parse_args(argv[1:])
-    return run_command(f"ldmg {name}", module.main, args)
+    prog = f"ldmg {name}"
+    return run_command(prog, lambda: module.main(module.parse(argv[1:], prog)))
 
 
 if __name__ == "__main__":

@@ -11,34 +11,55 @@ squared latent distances between the outcomes' frames, the scale ``--sigma`` act
 
 from __future__ import annotations
 
-import argparse
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
 from ldmg.cubes.constants import CUBE_NAMES
-from ldmg.cubes.latent.encoder import PHIS
+from ldmg.harness.cli import CliError, parse_with_config
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--layout", required=True, metavar="NAME_OR_FILE")
-    parser.add_argument(
-        "--outcome",
-        action="append",
-        choices=CUBE_NAMES,
-        default=None,
-        help="a cube whose touch frames to collect (repeat; default all four)",
-    )
-    parser.add_argument("--n", type=int, default=20, help="frames per outcome")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tries", type=int, default=10, help="expert draws per instance")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="JSON file (default runs/conditions/LAYOUT.json)"
-    )
-    parser.add_argument("--png", type=Path, default=None, help="also draw the frames")
-    parser.add_argument("--phi", choices=PHIS, default=None, help="embed with a shipped encoder")
-    parser.add_argument("--encoder", type=Path, default=None, help="embed with this encoder")
+@dataclass(frozen=True)
+class ConditionsCommand:
+    """Outcome frames ("guidance images") of a layout for the latent scorer, written as
+    states to --out; with --phi/--encoder also the mean squared latent distances between the
+    outcomes' frames. --config FILE.json supplies any option; flags given as well override it."""
+
+    layout: Annotated[str, tyro.conf.arg(metavar="NAME_OR_FILE")]
+    """a built-in layout or a layout JSON file"""
+    outcome: Annotated[
+        tuple[Literal["blue", "red", "green", "yellow"], ...], tyro.conf.UseAppendAction
+    ] = ()
+    """a cube whose touch frames to collect (repeat; default all four)"""
+    n: int = 20
+    """frames per outcome"""
+    seed: int = 0
+    tries: int = 10
+    """expert draws per instance"""
+    out: Path | None = None
+    """JSON file (default runs/conditions/LAYOUT.json)"""
+    png: Path | None = None
+    """also draw the frames"""
+    phi: Literal["image", "state"] | None = None
+    """embed with a shipped encoder"""
+    encoder: Path | None = None
+    """embed with this encoder"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n, int) and self.n < 1:
+            raise ValueError(f"n must be >= 1, got {self.n}")
+        if isinstance(self.tries, int) and self.tries < 1:
+            raise ValueError(f"tries must be >= 1, got {self.tries}")
+
+
+def parse(argv: list[str], prog: str = "ldmg conditions") -> ConditionsCommand:
+    """``ldmg conditions``' options from ``argv`` (and ``--config``)."""
+    return parse_with_config(ConditionsCommand, argv, prog, base=ConditionsCommand(tyro.MISSING))
 
 
 def draw_frames(conditions, path: Path, size: int = 96, columns: int = 10) -> None:
@@ -58,20 +79,17 @@ def draw_frames(conditions, path: Path, size: int = 96, columns: int = 10) -> No
     sheet.save(path)
 
 
-def main(args: argparse.Namespace) -> int:
+def main(args: ConditionsCommand) -> int:
     from ldmg.cubes.latent.conditions import build_conditions, distance_table
     from ldmg.cubes.layouts import get_layout
 
+    layout = get_layout(args.layout)
     try:
-        layout = get_layout(args.layout)
-        if args.n < 1:
-            raise ValueError(f"--n must be >= 1, got {args.n}")
         cs = build_conditions(
-            layout, args.outcome or CUBE_NAMES, n=args.n, seed=args.seed, tries=args.tries
+            layout, list(args.outcome) or CUBE_NAMES, n=args.n, seed=args.seed, tries=args.tries
         )
-    except (ValueError, RuntimeError) as err:
-        print(f"ldmg conditions: {err}", file=sys.stderr)
-        return 2
+    except RuntimeError as err:  # the expert found too few frames
+        raise CliError(str(err)) from None
     out = args.out or Path("runs/conditions") / f"{layout.name}.json"
     cs.save(out)
     for c in cs.outcomes:
@@ -88,11 +106,7 @@ def main(args: argparse.Namespace) -> int:
     if args.phi or args.encoder:
         from ldmg.cubes.latent.io import default_encoder_path, load_encoder
 
-        try:
-            enc = load_encoder(args.encoder or default_encoder_path(args.phi or "image"))
-        except (FileNotFoundError, ValueError) as err:
-            print(f"ldmg conditions: {err}", file=sys.stderr)
-            return 2
+        enc = load_encoder(args.encoder or default_encoder_path(args.phi or "image"))
         table = distance_table(cs.embed(enc))
         names = list(table)
         print(f"mean squared latent distance ({enc.config.phi} phi; diagonal: within outcome)")
