@@ -12,8 +12,10 @@ import os
 import sys
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 
 import torch
 
@@ -160,3 +162,31 @@ class RayExecutor:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class ExecutorOptions:
+    """Where a command runs its cells: the ``--executor``, ``--workers`` and ``--address``
+    flags (a command nests this config; its fields are flat flags)."""
+
+    executor: Literal["local", "ray"] = "local"
+    """run the cells in this process, or as Ray tasks (the ray extra)"""
+    workers: int = 2
+    """Ray workers (CPUs) of a local cluster; with --address, tasks in flight"""
+    address: str | None = None
+    """join a running Ray cluster at HOST:PORT instead of starting one (see docs/ray.md)"""
+
+    def __post_init__(self) -> None:
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"executor must be local or ray, got {self.executor!r}")
+        if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
+            raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
+
+    @contextmanager
+    def open(self, threads_per_worker: int = 1) -> Iterator[Executor]:
+        """The executor these options name (a Ray cluster is shut down on exit)."""
+        if self.executor == "local":
+            yield LocalExecutor()
+            return
+        with RayExecutor(self.workers, self.address, max(1, threads_per_worker)) as ex:
+            yield ex

@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 import tyro
 
 from ldmg.cubes.evaluation.models import load_models
-from ldmg.cubes.evaluation.rollout import EvalSettings, run_cell
+from ldmg.cubes.evaluation.rollout import CellResult, EvalSettings, run_cell, spec_models
 from ldmg.guidance import RULES
 from ldmg.harness.cells import Cell, parse_shard, run_cells
 from ldmg.harness.cli import CliError, parse_with_config, to_jsonable
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import (
     METHOD_LABELS,
     environment_info,
@@ -95,6 +96,8 @@ class ReproduceCommand:
     """show progress bars"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor ray: as Ray tasks; same results for the same seed)"""
 
     def __post_init__(self) -> None:
         if isinstance(self.runs, int) and self.runs < 1:
@@ -166,34 +169,64 @@ def _settings_line(s: EvalSettings) -> str:
     )
 
 
+def _checkpoint(path: Path | None) -> str | None:
+    """A checkpoint directory as a cell spec names it (absolute: Ray workers have their own
+    working directory); None: the shipped one."""
+    return None if path is None else str(Path(path).resolve())
+
+
+def table_cell(spec: dict[str, Any]) -> CellResult:
+    """One Table I cell from its spec (what an executor's worker runs), with the
+    trajectories and diagnostics the figures need. spec: "layout", "method", "runs",
+    "seed", "policy" / "classifier" (None: shipped), "progress"."""
+    policy, classifier = spec_models(spec)
+    return run_cell(
+        policy,
+        classifier,
+        spec["layout"],
+        spec["method"],
+        spec["runs"],
+        spec["seed"],
+        EvalSettings(),
+        progress=spec.get("progress", False),
+        record_trajectories=True,
+        collect_diagnostics=True,
+    )
+
+
 def reproduce_main(args: ReproduceCommand) -> int:
     runs = args.runs or 50
     policy, classifier, ckpts = load_models(args.policy, args.classifier)
     settings = EvalSettings()
     t0 = time.perf_counter()
-    results = []
-    cells = []
-    for lay in LAYOUTS:
-        for m in PAPER_METHODS:
-            r = run_cell(
-                policy,
-                classifier,
-                lay,
-                m,
-                runs,
-                args.seed,
-                settings,
-                progress=args.progress,
-                record_trajectories=True,
-                collect_diagnostics=True,
-            )
-            results.append(r)
-            cells.append(r.to_dict())
+    local = args.execution.executor == "local"
+    todo = [
+        Cell(
+            f"{lay}__{m}",
+            {
+                "layout": lay,
+                "method": m,
+                "runs": runs,
+                "seed": args.seed,
+                "policy": _checkpoint(args.policy),
+                "classifier": _checkpoint(args.classifier),
+                "progress": args.progress and local,
+            },
+        )
+        for lay in LAYOUTS
+        for m in PAPER_METHODS
+    ]
+    done: dict[str, CellResult] = {}
+    with args.execution.open(max(1, args.threads)) as ex:
+        for cell, r in ex.map(table_cell, todo, keys=[c.key for c in todo]):
+            done[cell.key] = r
             print(
-                f"{lay:>14s} {m:>9s}: Blue {100 * r.to_dict()['rates']['blue']:.0f}% "
+                f"{r.layout:>14s} {r.method:>9s}: Blue {100 * r.to_dict()['rates']['blue']:.0f}% "
                 f"({r.wall_s:.1f} s)",
                 flush=True,
             )
+    results = [done[c.key] for c in todo]
+    cells = [r.to_dict() for r in results]
     eval_s = time.perf_counter() - t0
     config = {
         "command": "ldmg reproduce",
@@ -306,67 +339,93 @@ def _cell_key(name: str, layout: str, method: str) -> str:
     return f"{slug}__{layout}__{method}"
 
 
+def ablation_cell(spec: dict[str, Any]) -> dict[str, Any]:
+    """One ablation cell from its spec (what an executor's worker runs): the cell's dict
+    with its config name, settings and classifier variant. spec: "config", "variant",
+    "layout", "method", "runs", "seed", "settings" (EvalSettings' fields), "policy" /
+    "classifier" checkpoint directories (None: shipped), "progress"."""
+    policy, classifier = spec_models(spec)
+    settings = EvalSettings(**spec["settings"])
+    r = run_cell(
+        policy,
+        classifier,
+        spec["layout"],
+        spec["method"],
+        spec["runs"],
+        spec["seed"],
+        settings,
+        progress=spec.get("progress", False),
+    )
+    d = r.to_dict()
+    d.update(
+        config=spec["config"],
+        settings=settings.to_dict(),
+        classifier=spec["variant"],
+        classifier_sha256=classifier.checkpoint["sha256"],
+    )
+    return d
+
+
 def ablation_main(args: ReproduceCommand) -> int:
     """Runs the ablation's cells (this process's shard) through the harness's resumable
-    cell runner: one JSON file per finished cell, so a killed run resumes and shards can
-    run in parallel; results.json and ablation.md are written from the finished cells."""
+    cell runner, on the chosen executor: one JSON file per finished cell, so a killed run
+    resumes and shards can run in parallel; results.json and ablation.md are written from
+    the finished cells."""
     runs = args.runs or 200
     try:
         shard = parse_shard(args.shard)
     except ValueError as e:
         raise CliError(f"--shard: {e}") from None
-    policy, classifier, ckpts = load_models(args.policy, args.classifier)
-    classifiers = {
-        "ce": classifier,
-        "softmax_ce": load_classifier(default_classifier_path("softmax_ce")),
-    }
-    ckpts["classifier_softmax_ce"] = classifiers["softmax_ce"].checkpoint
+    _, _, ckpts = load_models(args.policy, args.classifier)
+    softmax_ce = default_classifier_path("softmax_ce")
+    ckpts["classifier_softmax_ce"] = load_classifier(softmax_ce).checkpoint
+    classifiers = {"ce": _checkpoint(args.classifier), "softmax_ce": _checkpoint(softmax_ce)}
     out: Path = args.out / "ablation"
-    specs = {
-        _cell_key(name, lay, m): (name, settings, variant, lay, m)
+    local = args.execution.executor == "local"
+    todo = [
+        Cell(
+            _cell_key(name, lay, m),
+            {
+                "config": name,
+                "variant": variant,
+                "layout": lay,
+                "method": m,
+                "runs": runs,
+                "seed": args.seed,
+                "settings": settings.to_dict(),
+                "policy": _checkpoint(args.policy),
+                "classifier": classifiers[variant],
+                "progress": args.progress and local,
+            },
+        )
         for name, settings, variant, lay, m in _ablation_cells(runs)
-    }
+    ]
 
-    def run(spec: dict) -> dict:
-        name, settings, variant, lay, m = specs[spec["key"]]
-        r = run_cell(
-            policy,
-            classifiers[variant],
-            lay,
-            m,
-            runs,
-            args.seed,
-            settings,
-            progress=args.progress,
-        )
-        d = r.to_dict()
-        d.update(
-            config=name,
-            settings=settings.to_dict(),
-            classifier=variant,
-            classifier_sha256=classifiers[variant].checkpoint["sha256"],
-        )
+    def show(cell: Cell, d: dict) -> None:
         print(
-            f"{name:>22s} {lay:>14s} {m:>12s}: Blue {100 * d['rates']['blue']:.0f}% "
-            f"({r.wall_s:.1f} s)",
+            f"{d['config']:>22s} {d['layout']:>14s} {d['method']:>12s}: Blue "
+            f"{100 * d['rates']['blue']:.0f}% ({d['wall_s']:.1f} s)",
             flush=True,
         )
-        return d
 
-    cells, complete = run_cells(
-        [Cell(key, {"key": key}) for key in specs],
-        run,
-        out,
-        shard=shard,
-        same=lambda d, c: d["runs"] == runs and d["seed"] == args.seed,
-        assemble_only=args.assemble_only,
-    )
+    execution = ExecutorOptions() if args.assemble_only else args.execution
+    with execution.open(max(1, args.threads)) as ex:
+        cells, complete = run_cells(
+            todo,
+            ablation_cell,
+            out,
+            shard=shard,
+            same=lambda d, c: d["runs"] == runs and d["seed"] == args.seed,
+            executor=ex,
+            assemble_only=args.assemble_only,
+            on_done=show,
+        )
     wall = sum(c["wall_s"] for c in cells)
     config = {
         "command": "ldmg reproduce --ablation",
         "complete": complete,
         "cells_done": len(cells),
-        "cells_total": len(specs),
+        "cells_total": len(todo),
         "runs": runs,
         "seed": args.seed,
         "configs": {
@@ -381,7 +440,7 @@ def ablation_main(args: ReproduceCommand) -> int:
     table = ablation_table(cells, runs, wall)
     if not complete:
         table = (
-            f"**Partial: {len(cells)} of {len(specs)} cells done** (rerun "
+            f"**Partial: {len(cells)} of {len(todo)} cells done** (rerun "
             "`ldmg reproduce --ablation` to continue).\n\n" + table
         )
     (out / "ablation.md").write_text(table)

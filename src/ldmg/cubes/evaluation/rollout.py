@@ -248,6 +248,14 @@ def _load_once(path: str | Path, load: Callable[[Path], Any]) -> Any:
     return _LOADED[key]
 
 
+def spec_models(spec: dict[str, Any]) -> tuple[Any, Any]:
+    """The policy and classifier a cell spec names (its "policy" / "classifier" checkpoint
+    directories, default: the shipped ones), each loaded once per process."""
+    policy = _load_once(spec.get("policy") or default_policy_path(), load_policy)
+    classifier = _load_once(spec.get("classifier") or default_classifier_path(), load_classifier)
+    return policy, classifier
+
+
 def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one cell from a JSON-able spec (what an executor's worker runs) and return
     ``CellResult.to_dict()`` plus ``"spec"``.
@@ -256,8 +264,7 @@ def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     ones if absent) and optional "policy" / "classifier" checkpoint directories (default:
     the shipped ones), each loaded once per process.
     """
-    policy = _load_once(spec.get("policy") or default_policy_path(), load_policy)
-    classifier = _load_once(spec.get("classifier") or default_classifier_path(), load_classifier)
+    policy, classifier = spec_models(spec)
     settings = EvalSettings(**spec.get("settings", {}))
     res = run_cell(
         policy,

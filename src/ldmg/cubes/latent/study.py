@@ -3,7 +3,8 @@ the four latent modes (state / image phi x endpoint / path h_theta), on Cube Blo
 Diagonal, plus a sigma sweep, with the distribution of cos(f, n_nearest) along rollouts.
 
     python -m ldmg.cubes.latent.study [--runs 200] [--out results/latent] [--threads 1]
-        [--shard I/N] [--assemble-only] [--part main|sigma|all]
+        [--shard I/N] [--assemble-only] [--part main|sigma|all] [--config FILE.json]
+        [--executor local|ray --workers N --address HOST:PORT]
 
 Each finished cell is written to ``OUT/cells/<mode>__s<sigma>__<layout>__<method>.json``
 (counts, Wilson intervals, and a summary of the per-denoiser-call diagnostics), so a
@@ -17,19 +18,21 @@ scorer, so it is run once (classifier mode) and shared by every mode.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+import tyro
 
 from ldmg.cubes.evaluation.models import load_models
-from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell, spec_models
 from ldmg.harness.cells import Cell, parse_shard, run_cells
-from ldmg.harness.cli import CliError
+from ldmg.harness.cli import CliError, parse_with_config, run_command, to_jsonable
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import METHOD_LABELS, environment_info, write_results
 from ldmg.harness.stats import pct
 
@@ -324,20 +327,86 @@ def plot_cos_distribution(cells: list[dict], path: Path, methods: tuple[str, ...
     return save_figure(fig, path, dpi=100)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs", type=int, default=200, help="episodes per cell")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("results/latent"))
-    p.add_argument("--part", choices=("main", "sigma", "all"), default="all")
-    p.add_argument("--modes", default=",".join(MODES), help="comma-separated scorer modes")
-    p.add_argument("--methods", default=",".join(("none", *GUIDED)))
-    p.add_argument("--layouts", default=",".join(LAYOUTS))
-    p.add_argument("--horizon", type=int, default=400, help="control steps per episode")
-    p.add_argument("--shard", default="0/1", metavar="I/N", help="run every N-th cell from I")
-    p.add_argument("--assemble-only", action="store_true")
-    p.add_argument("--no-figure", action="store_true")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
-    p.add_argument("--no-progress", action="store_true")
+@dataclasses.dataclass(frozen=True)
+class StudyCommand:
+    """Every method in classifier and latent modes on Cube Blockade and Diagonal, the sigma
+    sweep and the cos(f, n_j) figure; one file per finished cell in OUT/cells/ (a killed run
+    resumes). --config FILE.json supplies any option; flags given as well override it."""
+
+    runs: int = 200
+    """episodes per cell"""
+    seed: int = 0
+    out: Path = Path("results/latent")
+    part: Literal["main", "sigma", "all"] = "all"
+    modes: str = ",".join(MODES)
+    """comma-separated scorer modes"""
+    methods: str = ",".join(("none", *GUIDED))
+    """comma-separated methods"""
+    layouts: str = ",".join(LAYOUTS)
+    """comma-separated layouts"""
+    horizon: int = 400
+    """control steps per episode"""
+    shard: Annotated[str, tyro.conf.arg(metavar="I/N")] = "0/1"
+    """run every N-th cell from I"""
+    assemble_only: bool = False
+    """only assemble the finished cells"""
+    figure: bool = True
+    """draw OUT/cos_f_n.png"""
+    threads: int = 1
+    """torch threads (0: torch's default)"""
+    progress: bool = True
+    """show progress bars"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+    execution: ExecutorOptions = dataclasses.field(default_factory=ExecutorOptions)
+    """where the cells run (--executor ray: as Ray tasks; same results for the same seed)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.runs, int) and self.runs < 1:
+            raise ValueError(f"runs must be >= 1, got {self.runs}")
+        if isinstance(self.horizon, int) and self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if isinstance(self.threads, int) and self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+        if isinstance(self.shard, str):
+            parse_shard(self.shard)  # "shard must be I/N with 0 <= I < N, got ..."
+        if isinstance(self.modes, str):
+            _split(self.modes, tuple(MODES), "modes")
+        if isinstance(self.methods, str):
+            _split(self.methods, METHODS, "methods")
+        if isinstance(self.layouts, str):
+            _split(self.layouts, LAYOUTS, "layouts")
+
+
+PROG = "python -m ldmg.cubes.latent.study"
+
+
+def parse(argv: list[str], prog: str = PROG) -> StudyCommand:
+    """The study's options from ``argv`` (and ``--config``)."""
+    return parse_with_config(StudyCommand, argv, prog)
+
+
+# Latent models loaded by this process (a worker runs many cells), keyed by (phi, variant).
+_LATENT: dict = {}
+
+
+def study_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    """One study cell from its spec (what an executor's worker runs): spec "mode",
+    "sigma", "layout", "method", "part", "runs", "seed", "settings" (EvalSettings' fields),
+    "progress"; the shipped policy, classifier and latent models, loaded once per process."""
+    policy, classifier = spec_models({})
+    cell = StudyCell(spec["mode"], spec["sigma"], spec["layout"], spec["method"], spec["part"])
+    settings = EvalSettings(**spec["settings"])
+    return run_study_cell(
+        cell,
+        spec["runs"],
+        spec["seed"],
+        policy,
+        classifier,
+        settings,
+        _LATENT,
+        spec.get("progress", False),
+    )
 
 
 def _split(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
@@ -348,20 +417,9 @@ def _split(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
     return items
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m ldmg.cubes.latent.study",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_arguments(p)
-    a = p.parse_args(argv)
-    if a.runs < 1:
-        raise CliError(f"--runs must be >= 1, got {a.runs}")
-    try:
-        shard = parse_shard(a.shard)
-    except ValueError as e:
-        raise CliError(f"--shard: {e}") from None
+def run_study(a: StudyCommand) -> int:
+    """Run this shard's unfinished cells on ``a.execution``, then assemble what is done."""
+    shard = parse_shard(a.shard)
     if a.threads:
         torch.set_num_threads(a.threads)
     modes = _split(a.modes, tuple(MODES), "modes")
@@ -369,34 +427,46 @@ def main(argv: list[str] | None = None) -> int:
     layouts = _split(a.layouts, LAYOUTS, "layouts")
     settings = EvalSettings(horizon=a.horizon)
     todo = study_cells(a.part, modes, methods, layouts)
-    policy, classifier, ckpts = load_models(None, None)
-    models: dict = {}
-    by_key = {c.slug: c for c in todo}
+    _, _, ckpts = load_models(None, None)
     t0 = time.perf_counter()
-
-    def run(spec: dict) -> dict:
-        cell = by_key[spec["key"]]
-        d = run_study_cell(
-            cell, a.runs, a.seed, policy, classifier, settings, models, not a.no_progress
+    local = a.execution.executor == "local"
+    specs = [
+        Cell(
+            c.slug,
+            {
+                **dataclasses.asdict(c),
+                "runs": a.runs,
+                "seed": a.seed,
+                "settings": settings.to_dict(),
+                "progress": a.progress and local,
+            },
         )
+        for c in todo
+    ]
+
+    def show(cell: Cell, d: dict) -> None:
         diag = d["diagnostics"]
         cos = f", cos(f,n_near) median {diag['cos_f_n_nearest_q'][2]:+.2f}" if diag else ""
+        c = cell.spec
         print(
-            f"{cell.mode:>15s} s={cell.sigma:<5g} {cell.layout:>14s} {cell.method:>12s}: "
+            f"{c['mode']:>15s} s={c['sigma']:<5g} {c['layout']:>14s} {c['method']:>12s}: "
             f"Blue {100 * d['rates']['blue']:.0f}%{cos} ({d['wall_s']:.0f} s)",
             flush=True,
         )
-        return d
 
     same = lambda d, c: d["runs"] == a.runs and d["seed"] == a.seed  # noqa: E731
-    cells, _ = run_cells(
-        [Cell(key, {"key": key}) for key in by_key],
-        run,
-        a.out,
-        shard=shard,
-        same=same,
-        assemble_only=a.assemble_only,
-    )
+    execution = ExecutorOptions() if a.assemble_only else a.execution
+    with execution.open(max(1, a.threads)) as ex:
+        cells, _ = run_cells(
+            specs,
+            study_cell_spec,
+            a.out,
+            shard=shard,
+            same=same,
+            executor=ex,
+            assemble_only=a.assemble_only,
+            on_done=show,
+        )
     cells = [c for c in cells if same(c, None)]
 
     complete = len(cells) == len(todo)
@@ -417,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         "environment": environment_info(),
         "sum_of_cell_wall_s": round(sum(c["wall_s"] for c in cells), 1),
         "this_invocation_s": round(time.perf_counter() - t0, 1),
+        "cli": to_jsonable(a, skip=("config",)),  # --config reads this back
     }
     if not cells:
         print("no finished cells yet")
@@ -431,12 +502,17 @@ def main(argv: list[str] | None = None) -> int:
         f"Cell wall time in all: {wall / 60:.0f} min.\n"
     )
     (a.out / "table.md").write_text(text)
-    if not a.no_figure and any(
+    if a.figure and any(
         c.get("diagnostics") and c.get("part", "main") == "main" for c in cells
     ):
         plot_cos_distribution(cells, a.out / "cos_f_n.png")
     print(text)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return run_command(PROG, lambda: run_study(parse(argv)))
 
 
 if __name__ == "__main__":
