@@ -324,3 +324,74 @@ def test_conditions_flags_config_and_errors(tmp_path, capsys):
     ):
         assert cli.main(["conditions", *flags]) == 2
         _one_line(capsys, "ldmg conditions", needle)
+
+
+# -- the executor flags of ldmg reproduce and the latent study -----------------------------
+def test_reproduce_and_study_take_the_executor_flags_of_eval(tmp_path, capsys):
+    from ldmg.cubes.evaluation import cli_eval
+    from ldmg.cubes.latent import study
+    from ldmg.harness.executors import ExecutorOptions
+
+    e = cli_eval.parse(["--layout", "diagonal", "--out", "o"])
+    for parse in (cli_reproduce.parse, study.parse):
+        d = parse([])
+        assert d.execution == ExecutorOptions() == ExecutorOptions("local", 2, None)
+        assert (e.executor, e.workers, e.address) == ("local", 2, None)  # eval's defaults
+        argv = ["--executor", "ray", "--workers", "3", "--address", "127.0.0.1:6379"]
+        assert parse(argv).execution == ExecutorOptions("ray", 3, "127.0.0.1:6379")
+        (tmp_path / "c.json").write_text(json.dumps({"execution": {"executor": "ray"}}))
+        c = parse(["--config", str(tmp_path / "c.json"), "--workers", "5"])
+        assert c.execution == ExecutorOptions("ray", 5, None)
+    assert cli_reproduce.parse(["--ablation", "--executor", "ray"]).ablation
+    for flags, needle in (
+        (["--executor", "dask"], "--executor: invalid choice"),
+        (["--workers", "0"], "--workers: workers must be in [1, 4096]"),
+        (["--workers", "x"], "--workers"),
+    ):
+        assert cli.main(["reproduce", *flags]) == 2
+        _one_line(capsys, "ldmg reproduce", needle)
+        assert study.main(flags) == 2
+        _one_line(capsys, study.PROG, needle)
+
+
+# -- python -m ldmg.cubes.latent.study -----------------------------------------------------
+def test_study_flags_config_and_errors(tmp_path, capsys):
+    from ldmg.cubes.latent import study
+
+    d = study.parse([])
+    assert d == study.StudyCommand()
+    assert (d.runs, d.seed, d.out, d.part, d.horizon, d.shard, d.threads) == (
+        200,
+        0,
+        Path("results/latent"),
+        "all",
+        400,
+        "0/1",
+        1,
+    )
+    assert (d.modes, d.layouts) == (",".join(study.MODES), ",".join(study.LAYOUTS))
+    assert (d.assemble_only, d.figure, d.progress) == (False, True, True)
+    argv = ["--runs", "3", "--part", "main", "--modes", "classifier", "--methods", "none,ldmg"]
+    argv += ["--assemble-only", "--no-figure", "--no-progress", "--shard", "1/2"]
+    c = study.parse(argv)
+    assert (c.runs, c.part, c.modes, c.methods, c.assemble_only, c.figure, c.progress) == (
+        3,
+        "main",
+        "classifier",
+        "none,ldmg",
+        True,
+        False,
+        False,
+    )
+    (tmp_path / "c.json").write_text(json.dumps({"runs": 4, "horizon": 20, "part": "sigma"}))
+    c = study.parse(["--config", str(tmp_path / "c.json"), "--runs", "9"])
+    assert (c.runs, c.horizon, c.part) == (9, 20, "sigma")
+    for flags, needle in (
+        (["--runs", "0"], "--runs: runs must be >= 1"),
+        (["--part", "x"], "--part: invalid choice"),
+        (["--modes", "nope"], "--modes: unknown"),
+        (["--shard", "2/2"], "shard must be I/N"),
+        (["--horizon", "x"], "--horizon"),
+    ):
+        assert study.main(flags) == 2
+        _one_line(capsys, study.PROG, needle)

@@ -126,3 +126,53 @@ def test_ldmg_eval_on_ray_gives_the_local_counts_and_resumes(tmp_path):
         assert (a["layout"], a["method"], a["counts"]) == (b["layout"], b["method"], b["counts"])
         assert a["mean_steps"] == b["mean_steps"]
     assert len(list((tmp_path / "ray" / "cells").glob("*.json"))) == 2
+
+
+def _counts(cells: list[dict]) -> list[tuple]:
+    keys = ("layout", "method", "counts", "mean_steps")
+    return sorted(tuple(str(c.get(k)) for k in (*keys, "mode", "sigma")) for c in cells)
+
+
+@needs_ray
+@pytest.mark.slow
+def test_study_on_ray_gives_the_local_cells(tmp_path):
+    import json
+
+    from ldmg.cubes.latent import study
+
+    argv = ["--runs", "2", "--horizon", "15", "--part", "main", "--modes", "classifier"]
+    argv += ["--methods", "none,ldmg", "--layouts", "cube_blockade", "--no-progress"]
+    argv += ["--no-figure"]
+    assert study.main([*argv, "--out", str(tmp_path / "local")]) == 0
+    ray_argv = [*argv, "--executor", "ray", "--workers", "2", "--out", str(tmp_path / "ray")]
+    assert study.main(ray_argv) == 0
+    local, remote = (
+        json.loads((tmp_path / d / "results.json").read_text())["cells"] for d in ("local", "ray")
+    )
+    assert len(local) == 2 and _counts(local) == _counts(remote)
+    assert _without_wall_time(remote) == _without_wall_time(local)  # diagnostics too
+
+
+@needs_ray
+@pytest.mark.slow
+def test_reproduce_on_ray_gives_the_local_cells(tmp_path, monkeypatch):
+    """Table I with 1 run per cell and 15 control steps (the settings travel in each cell's
+    spec, so the Ray workers run them too)."""
+    import json
+
+    from ldmg import cli
+    from ldmg.cubes.evaluation import cli_reproduce
+    from ldmg.cubes.evaluation.rollout import EvalSettings
+
+    short = {"horizon": 15, "substeps": 1}
+    monkeypatch.setattr(cli_reproduce, "EvalSettings", lambda **kw: EvalSettings(**{**short, **kw}))
+    argv = ["reproduce", "--runs", "1", "--no-figures", "--no-progress", "--threads", "1"]
+    assert cli.main([*argv, "--out", str(tmp_path / "local")]) == 0
+    ray_argv = [*argv, "--executor", "ray", "--workers", "2", "--out", str(tmp_path / "ray")]
+    assert cli.main(ray_argv) == 0
+    local, remote = (
+        json.loads((tmp_path / d / "results.json").read_text()) for d in ("local", "ray")
+    )
+    assert local["config"]["settings"]["horizon"] == 15 and len(local["cells"]) == 8
+    assert _counts(local["cells"]) == _counts(remote["cells"])
+    assert (tmp_path / "ray" / "table1.md").read_text().count("|") > 0

@@ -178,7 +178,8 @@ def _checkpoint(path: Path | None) -> str | None:
 def table_cell(spec: dict[str, Any]) -> CellResult:
     """One Table I cell from its spec (what an executor's worker runs), with the
     trajectories and diagnostics the figures need. spec: "layout", "method", "runs",
-    "seed", "policy" / "classifier" (None: shipped), "progress"."""
+    "seed", "settings" (EvalSettings' fields), "policy" / "classifier" (None: shipped),
+    "progress"."""
     policy, classifier = spec_models(spec)
     return run_cell(
         policy,
@@ -187,7 +188,7 @@ def table_cell(spec: dict[str, Any]) -> CellResult:
         spec["method"],
         spec["runs"],
         spec["seed"],
-        EvalSettings(),
+        EvalSettings(**spec["settings"]),
         progress=spec.get("progress", False),
         record_trajectories=True,
         collect_diagnostics=True,
@@ -208,6 +209,7 @@ def reproduce_main(args: ReproduceCommand) -> int:
                 "method": m,
                 "runs": runs,
                 "seed": args.seed,
+                "settings": settings.to_dict(),
                 "policy": _checkpoint(args.policy),
                 "classifier": _checkpoint(args.classifier),
                 "progress": args.progress and local,

@@ -502,9 +502,7 @@ def run_study(a: StudyCommand) -> int:
         f"Cell wall time in all: {wall / 60:.0f} min.\n"
     )
     (a.out / "table.md").write_text(text)
-    if a.figure and any(
-        c.get("diagnostics") and c.get("part", "main") == "main" for c in cells
-    ):
+    if a.figure and any(c.get("diagnostics") and c.get("part", "main") == "main" for c in cells):
         plot_cos_distribution(cells, a.out / "cos_f_n.png")
     print(text)
     return 0
