@@ -20,6 +20,8 @@ passes as soon as one cube is farther than 20/512 from the waypoint in the [-1, 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -32,7 +34,8 @@ from ldmg.cubes.constants import (
     normalise,
     px_to_action,
 )
-from ldmg.cubes.protocol import PROTOCOLS, ProtocolConfig, get_protocol
+from ldmg.cubes.protocol import ProtocolConfig, get_protocol
+from ldmg.harness.cli import module_main, parse_with_config
 
 __all__ = [
     "ACTION_NOISE",
@@ -356,27 +359,48 @@ def blockade_sides(
     }
 
 
-if __name__ == "__main__":  # pragma: no cover
-    import argparse
+PROG = "python -m ldmg.cubes.expert"
 
-    parser = argparse.ArgumentParser(
-        prog="python -m ldmg.cubes.expert",
-        description="measure the expert's first-attempt success rate on random layouts",
-    )
-    parser.add_argument("--layouts", type=int, default=500, help="layouts (4 demos each)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--protocol", choices=sorted(PROTOCOLS), default="ldmg")
-    parser.add_argument("--no-checks", action="store_true", help="run the first draw unchecked")
-    parser.add_argument(
-        "--blockade",
-        action="store_true",
-        help="instead: which side of Red one-waypoint paths to Blue pass on Cube Blockade "
-        "(--layouts draws)",
-    )
-    a = parser.parse_args()
-    checks = "none" if a.no_checks else None
-    run = blockade_sides if a.blockade else measure
-    result = run(a.layouts, a.seed, a.protocol, plan_checks=checks)
+
+@dataclass(frozen=True)
+class ExpertCommand:
+    """Measure the expert's first-attempt success rate on random layouts (or, with
+    --blockade, which side of Red one-waypoint paths to Blue pass on Cube Blockade).
+    --config FILE.json supplies any option."""
+
+    layouts: int = 500
+    """layouts (4 demos each); with --blockade, draws"""
+    seed: int = 0
+    protocol: Literal["dynaguide", "ldmg"] = "ldmg"
+    """the protocol whose expert and layout draws apply"""
+    checks: bool = True
+    """check the planned path (--no-checks: run the first draw unchecked)"""
+    blockade: bool = False
+    """instead: which side of Red one-waypoint paths to Blue pass on Cube Blockade"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.layouts, int) and self.layouts < 1:
+            raise ValueError(f"layouts must be >= 1, got {self.layouts}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> ExpertCommand:
+    return parse_with_config(ExpertCommand, argv, prog)
+
+
+def run(a: ExpertCommand) -> int:
+    measure_fn = blockade_sides if a.blockade else measure
+    result = measure_fn(a.layouts, a.seed, a.protocol, plan_checks=None if a.checks else "none")
     print(
         ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in result.items())
     )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return module_main(PROG, parse, run, argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -11,38 +11,69 @@ each, the speed-up, and the profile's top entries of the batched run (what is le
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import io
 import platform
 import pstats
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from ldmg.cubes.evaluation.models import load_models
 from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell
+from ldmg.harness.cli import module_main, parse_with_config
+
+PROG = "python -m ldmg.cubes.perf"
+
+
+@dataclass(frozen=True)
+class PerfCommand:
+    """One cell batched on the vector backend against one rollout at a time on pymunk, with
+    a profile of the batched run. --config FILE.json supplies any option."""
+
+    layout: str = "cube_blockade"
+    """a built-in layout or a layout JSON file"""
+    method: str = "ldmg"
+    """the guidance method (none, additive, perp_neg, ldmg, ...)"""
+    runs: int = 50
+    """episodes in the batched run"""
+    sequential_runs: int | None = None
+    """episodes run one at a time (default: --runs; the first of the same cell)"""
+    seed: int = 0
+    threads: int = 1
+    """torch threads"""
+    policy: Path | None = None
+    """policy checkpoint directory (default: the bundled one)"""
+    classifier: Path | None = None
+    """classifier checkpoint directory (default: the bundled one)"""
+    out: Path | None = None
+    """also write the report (markdown)"""
+    profile_top: int = 15
+    """profile entries to report"""
+    profile_runs: int = 100
+    """episodes of the profiled run"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.method, str) and self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        for name in ("runs", "sequential_runs", "threads", "profile_top", "profile_runs"):
+            value = getattr(self, name)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> PerfCommand:
+    return parse_with_config(PerfCommand, argv, prog)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--layout", default="cube_blockade")
-    p.add_argument("--method", default="ldmg", choices=METHODS)
-    p.add_argument("--runs", type=int, default=50, help="episodes in the batched run")
-    p.add_argument(
-        "--sequential-runs",
-        type=int,
-        default=None,
-        help="episodes run one at a time (default: --runs; the first of the same cell)",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--policy", type=Path, default=None)
-    p.add_argument("--classifier", type=Path, default=None)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--profile-top", type=int, default=15, help="profile entries to report")
-    p.add_argument("--profile-runs", type=int, default=100, help="episodes of the profiled run")
-    a = p.parse_args(argv)
+    return module_main(PROG, parse, run, argv)
+
+
+def run(a: PerfCommand) -> int:
     torch.set_num_threads(a.threads)
     policy, classifier, _ = load_models(a.policy, a.classifier)
     rows = []

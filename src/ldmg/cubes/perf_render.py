@@ -15,15 +15,17 @@ and the time extrapolated to the 1.0M-frame cache.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ldmg.cubes.constants import AGENT_RADIUS, CUBE_SIZE
 from ldmg.cubes.layouts import LAYOUTS
 from ldmg.cubes.render import render_state
+from ldmg.harness.cli import module_main, parse_with_config
 
 CACHE_FRAMES = 1_000_000
 BATCH = 4096  # build_latent_cache's default batch
@@ -59,16 +61,44 @@ def episode_frames(n_frames: int, seed: int = 0) -> dict[str, np.ndarray]:
     return {k: v.astype(np.float32).astype(np.float64) for k, v in stored.items()}
 
 
+PROG = "python -m ldmg.cubes.perf_render"
+
+
+@dataclass(frozen=True)
+class PerfRenderCommand:
+    """The per-frame PIL renderer against render_batch on the latent cache's frames (speed,
+    pixel equality). --config FILE.json supplies any option."""
+
+    frames: int = 100_000
+    """frames for render_batch"""
+    reference_frames: int = 2000
+    """frames for the per-frame reference (both must render them identically)"""
+    size: int = 32
+    """image side (px)"""
+    workers: int = 1
+    """render processes (the cache: 2)"""
+    seed: int = 0
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        for name in ("frames", "reference_frames", "size", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> PerfRenderCommand:
+    return parse_with_config(PerfRenderCommand, argv, prog)
+
+
 def main(argv: list[str] | None = None) -> int:
+    return module_main(PROG, parse, run, argv)
+
+
+def run(a: PerfRenderCommand) -> int:
     from ldmg.cubes.latent.encoder import render_frames
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--frames", type=int, default=100_000, help="frames for render_batch")
-    p.add_argument("--reference-frames", type=int, default=2000)
-    p.add_argument("--size", type=int, default=32)
-    p.add_argument("--workers", type=int, default=1, help="render processes (the cache: 2)")
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
     s = episode_frames(max(a.frames, a.reference_frames), a.seed)
     agent, cubes, angles = s["agent_pos"], s["cube_pos"], s["cube_angle"]
     n_ref = a.reference_frames

@@ -31,9 +31,10 @@ random episodes and times them.
 
 from __future__ import annotations
 
-import argparse
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,7 @@ from ldmg.cubes.constants import (
 )
 from ldmg.cubes.env import CubeTouchEnv, state_obs
 from ldmg.cubes.layouts import Layout, get_layout
+from ldmg.harness.cli import module_main, parse_with_config
 from ldmg.harness.runner import BatchStep
 
 __all__ = [
@@ -634,15 +636,37 @@ def _markdown(report: list[dict[str, Any]], seed: int, num_envs: int, wall: floa
     return "\n".join(lines)
 
 
+PROG = "python -m ldmg.cubes.vector"
+
+
+@dataclass(frozen=True)
+class VectorCheckCommand:
+    """Check the vector backend against pymunk episode by episode (outcome, step,
+    positions) and time both. --config FILE.json supplies any option."""
+
+    episodes: int = 10_000
+    seed: int = 0
+    num_envs: int = 1000
+    """episodes per batch"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "num_envs"):
+            value = getattr(self, name)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> VectorCheckCommand:
+    return parse_with_config(VectorCheckCommand, argv, prog)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m ldmg.cubes.vector",
-        description="check the vector backend against pymunk episode by episode and time both",
-    )
-    parser.add_argument("--episodes", type=int, default=10_000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--num-envs", type=int, default=1000, help="episodes per batch")
-    args = parser.parse_args(argv)
+    return module_main(PROG, parse, run, argv)
+
+
+def run(args: VectorCheckCommand) -> int:
     t0 = time.perf_counter()
     report = compare_backends(args.episodes, args.seed, args.num_envs)
     print(_markdown(report, args.seed, args.num_envs, time.perf_counter() - t0))

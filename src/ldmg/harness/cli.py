@@ -233,3 +233,12 @@ def option_value(argv: list[str], flag: str) -> str | None:
     pre.add_argument(flag, default=None, nargs="?")
     known, _ = pre.parse_known_args(argv)
     return getattr(known, flag.lstrip("-").replace("-", "_"))
+
+
+def module_main(
+    prog: str, parse: Callable[[list[str]], Any], run: Callable[[Any], Any], argv: Any = None
+) -> int:
+    """The entry point of a ``python -m`` command: ``run(parse(argv))`` (``sys.argv[1:]``
+    when ``argv`` is None), user errors one line and status 2 (:func:`run_command`)."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return run_command(prog, lambda: run(parse(args)))

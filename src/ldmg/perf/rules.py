@@ -12,14 +12,15 @@ Prints (and optionally writes) three tables:
 
 from __future__ import annotations
 
-import argparse
 import platform
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch.utils import benchmark
 
 from ldmg.guidance import get_rule, ldmg, ldmg_dense, rule_names
+from ldmg.harness.cli import module_main, parse_with_config
 from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 from ldmg.scorers import ClassifierScorer
 
@@ -114,13 +115,43 @@ def step_table(batch: int, min_run_time: float, j: int = 3) -> list[str]:
     return rows
 
 
+PROG = "python -m ldmg.perf.rules"
+
+
+@dataclass(frozen=True)
+class RulesBenchCommand:
+    """Time each guidance rule, rank-1 LDMG against the dense construction, and one full
+    guided DDIM step. --config FILE.json supplies any option."""
+
+    batch: int = 50
+    """samples per call (B)"""
+    threads: int = 1
+    """torch intra-op threads"""
+    min_run_time: float = 0.3
+    """seconds per measurement"""
+    out: Path | None = None
+    """also write the tables (markdown)"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        for name in ("batch", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if isinstance(self.min_run_time, float | int) and not self.min_run_time > 0:
+            raise ValueError(f"min_run_time must be > 0, got {self.min_run_time}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> RulesBenchCommand:
+    return parse_with_config(RulesBenchCommand, argv, prog)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--batch", type=int, default=50)
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    p.add_argument("--min-run-time", type=float, default=0.3, help="seconds per measurement")
-    p.add_argument("--out", type=Path, default=None, help="also write the tables (markdown)")
-    a = p.parse_args(argv)
+    return module_main(PROG, parse, run, argv)
+
+
+def run(a: RulesBenchCommand) -> int:
     torch.set_num_threads(a.threads)
     head = (
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
