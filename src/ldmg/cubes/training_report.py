@@ -14,19 +14,96 @@ writes ``classifier_by_noise.json``, ``classifier_accuracy_vs_k.png`` and
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import torch
+import tyro
 
 from ldmg.cubes.figures import arena
 from ldmg.cubes.figures.common import new_figure, save_figure
+from ldmg.harness.cli import CliError, module_main, parse_with_config
 from ldmg.models.io import default_policy_path, load_classifier, load_policy
 
 NOISE_KS = (0, 5, 10, 15, 20, 25, 30, 40, 50, 60, 70, 80, 90, 95, 99)
+PROG = "python -m ldmg.cubes.training_report"
+
+
+def _check_positive(cmd: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(cmd, name)
+        if isinstance(value, int) and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+@dataclass(frozen=True)
+class PolicyReportCommand:
+    """Unguided rollouts of the policy on random and cube_blockade (touch rate, per-cube
+    shares); writes OUT/policy_rollouts.json and .png. --config FILE.json supplies any option."""
+
+    policy: Path | None = None
+    """checkpoint dir (default: the shipped one)"""
+    runs: int = 200
+    seed: int = 0
+    substeps: tuple[int, ...] = (1, 4)
+    """M of each run (the first is plotted)"""
+    out: Path = Path("docs/img")
+    threads: int = 1
+    """torch threads"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "runs", "threads")
+        if isinstance(self.substeps, tuple) and (not self.substeps or min(self.substeps) < 1):
+            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+
+
+@dataclass(frozen=True)
+class ClassifierReportCommand:
+    """Accuracy, mean confidence and ECE by noise level k on held-out layouts; writes
+    OUT/classifier_by_noise.json and two plots. --config FILE.json supplies any option."""
+
+    classifier: Annotated[
+        tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="NAME=DIR")
+    ]
+    """a classifier to report, as NAME=DIR (repeat)"""
+    data: Path = Path("data/cubes.zarr")
+    windows: int = 50_000
+    """held-out windows"""
+    seed: int = 4321
+    out: Path = Path("docs/img")
+    threads: int = 1
+    """torch threads"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "windows", "threads")
+        if isinstance(self.classifier, tuple):
+            if not self.classifier:
+                raise ValueError("classifier must be given at least once, as NAME=DIR")
+            bad = [c for c in self.classifier if "=" not in c]
+            if bad:
+                raise ValueError(f"classifier must be NAME=DIR, got {bad}")
+
+
+REPORTS = {"policy": PolicyReportCommand, "classifier": ClassifierReportCommand}
+
+
+def parse(argv: list[str], prog: str = PROG) -> PolicyReportCommand | ClassifierReportCommand:
+    """``policy`` or ``classifier`` (the first word) and its options."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(f"usage: {prog} {{policy,classifier}} [--help] [FLAGS]\n\n{__doc__}")
+        raise SystemExit(0 if argv else 2)
+    if argv[0] not in REPORTS:
+        raise CliError(f"choose policy or classifier, got {argv[0]!r}")
+    cls = REPORTS[argv[0]]
+    base = cls() if cls is PolicyReportCommand else cls(tyro.MISSING)
+    return parse_with_config(cls, argv[1:], f"{prog} {argv[0]}", base)
 
 
 # -- policy -----------------------------------------------------------------------------
@@ -94,7 +171,7 @@ def plot_rollouts(result: dict, seed: int, path: Path, n_random: int = 8) -> Non
     save_figure(fig, path, dpi=110)
 
 
-def policy_main(args: argparse.Namespace) -> int:
+def policy_main(args: PolicyReportCommand) -> int:
     torch.set_num_threads(args.threads)
     policy = load_policy(args.policy or default_policy_path())
     out = Path(args.out)
@@ -115,7 +192,7 @@ def policy_main(args: argparse.Namespace) -> int:
 
 
 # -- classifier -------------------------------------------------------------------------
-def classifier_main(args: argparse.Namespace) -> int:
+def classifier_main(args: ClassifierReportCommand) -> int:
     from ldmg.cubes.data import load_split
     from ldmg.training.data import fixed_indices, to_batch
     from ldmg.training.metrics import metrics_by_noise
@@ -201,27 +278,12 @@ def plot_classifier(result: dict, out: Path) -> None:
     save_figure(fig, out / "classifier_reliability.png", dpi=110)
 
 
+def run(args: PolicyReportCommand | ClassifierReportCommand) -> int:
+    return policy_main(args) if isinstance(args, PolicyReportCommand) else classifier_main(args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m ldmg.cubes.training_report", description=__doc__
-    )
-    sub = parser.add_subparsers(dest="what", required=True)
-    p = sub.add_parser("policy")
-    p.add_argument("--policy", default=None, help="checkpoint dir (default: the shipped one)")
-    p.add_argument("--runs", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--substeps", type=int, nargs="+", default=[1, 4])
-    p.add_argument("--out", default="docs/img")
-    p.add_argument("--threads", type=int, default=1)
-    c = sub.add_parser("classifier")
-    c.add_argument("--data", default="data/cubes.zarr")
-    c.add_argument("--classifier", action="append", required=True, metavar="NAME=DIR")
-    c.add_argument("--windows", type=int, default=50_000)
-    c.add_argument("--seed", type=int, default=4321)
-    c.add_argument("--out", default="docs/img")
-    c.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args(argv)
-    return policy_main(args) if args.what == "policy" else classifier_main(args)
+    return module_main(PROG, parse, run, argv)
 
 
 if __name__ == "__main__":

@@ -13,14 +13,15 @@ windows whose outcome is still open from those where it is settled.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import torch
+import tyro
 
 from ldmg.cubes.data import CubeDataset
 from ldmg.cubes.latent.data import LatentCache, LatentWindows
@@ -33,6 +34,7 @@ from ldmg.cubes.latent.train import (
     predict_frames,
     split_episodes,
 )
+from ldmg.harness.cli import legacy_argv, module_main, parse_with_config
 from ldmg.training.data import fixed_indices
 
 
@@ -101,7 +103,7 @@ def evaluate(
             f"trained on encoder {want}"
         )
     ds = CubeDataset(data)
-    split = argparse.Namespace(
+    split = SimpleNamespace(
         val_fraction=val_fraction, split_seed=split_seed, max_episodes=max_episodes
     )
     _, val_eps = split_episodes(split, ds)
@@ -119,35 +121,66 @@ def evaluate(
     }
 
 
+PROG = "python -m ldmg.cubes.latent.heldout"
+
+
+@dataclass(frozen=True)
+class HeldoutCommand:
+    """Held-out validation of a trained h_theta on a latent cache of its encoder.
+    --config FILE.json supplies any option; --ks also takes one comma-separated value."""
+
+    dynamics: Path
+    """a dynamics checkpoint directory"""
+    latent_cache: Path
+    """a cache of the same encoder"""
+    data: Path = Path("data/cubes.zarr")
+    max_episodes: int = 12_000
+    """episodes of the layout split (0: all)"""
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    val_windows: int = 20_000
+    ks: tuple[int, ...] = (0, 50, 90)
+    """noise levels"""
+    out: Path | None = None
+    """also write the report as JSON"""
+    threads: int = 1
+    """torch threads"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_episodes, int) and self.max_episodes < 0:
+            raise ValueError(f"max_episodes must be >= 0, got {self.max_episodes}")
+        for name in ("val_windows", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, int) and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if isinstance(self.ks, tuple) and (not self.ks or min(self.ks) < 0):
+            raise ValueError(f"ks must be noise levels >= 0, got {self.ks}")
+
+
+def parse(argv: list[str], prog: str = PROG) -> HeldoutCommand:
+    base = HeldoutCommand(tyro.MISSING, tyro.MISSING)
+    return parse_with_config(HeldoutCommand, legacy_argv(argv, comma_lists=("--ks",)), prog, base)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m ldmg.cubes.latent.heldout", description=__doc__)
-    p.add_argument("--dynamics", required=True, help="a dynamics checkpoint directory")
-    p.add_argument("--latent-cache", required=True, help="a cache of the same encoder")
-    p.add_argument("--data", default="data/cubes.zarr")
-    p.add_argument("--max-episodes", type=int, default=12_000, help="0: all episodes")
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--split-seed", type=int, default=0)
-    p.add_argument("--val-windows", type=int, default=20_000)
-    p.add_argument("--ks", default="0,50,90", help="noise levels, comma-separated")
-    p.add_argument("--out", type=Path, default=None, help="also write the report as JSON")
-    p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args(argv)
+    return module_main(PROG, parse, run, argv)
+
+
+def run(a: HeldoutCommand) -> int:
     torch.set_num_threads(a.threads)
-    try:
-        ks = tuple(int(k) for k in a.ks.split(",") if k)
-        report = evaluate(
-            a.dynamics,
-            a.latent_cache,
-            a.data,
-            a.max_episodes or None,
-            a.val_fraction,
-            a.split_seed,
-            a.val_windows,
-            ks,
-        )
-    except (FileNotFoundError, ValueError) as err:
-        print(f"ldmg.cubes.latent.heldout: {err}", file=sys.stderr)
-        return 2
+    ks = a.ks
+    report = evaluate(
+        a.dynamics,
+        a.latent_cache,
+        a.data,
+        a.max_episodes or None,
+        a.val_fraction,
+        a.split_seed,
+        a.val_windows,
+        ks,
+    )
     h, m = report["held_out"], report["metrics"]
     print(f"{a.dynamics}: {h['windows']} windows of {h['layouts']} held-out layouts")
     print("  " + "  ".join(f"acc_k{k} {m[f'acc_k{k}']:.4f}" for k in ks))
