@@ -230,10 +230,8 @@ def test_cli_and_pipeline(store, tmp_path, monkeypatch, capsys):
     assert latent_train.main(args) == 0
     model = load_dynamics(dyn_out / "model")
     assert model.config.n_frames == 3 and model.config.latent_dim == 10
-    parser = argparse.ArgumentParser()
-    latent_train.add_arguments(parser)
     cfg = latent_train.build_config(
-        parser.parse_args(["dynamics", "--encoder", str(enc_out / "model"), "--variant", "path"])
+        ["dynamics", "--encoder", str(enc_out / "model"), "--variant", "path"]
     )
     assert cfg.out == "runs/latent/dynamics_state_path" and cfg.dynamics.n_frames == 4
     assert latent_train.main(["encoder", "--phi", "state", "--latent-dim", "4"]) == 2
@@ -333,13 +331,9 @@ def test_single_dynamics_run_defaults_to_the_phis_shipped_settings(tmp_path):
     enc = tmp_path / "enc"
     enc.mkdir()
     (enc / "config.json").write_text(json.dumps({"config": {"latent_dim": 32, "phi": "image"}}))
-    parser = argparse.ArgumentParser()
-    latent_train.add_arguments(parser)
 
     def cfg(*extra):
-        return latent_train.build_config(
-            parser.parse_args(["dynamics", "--encoder", str(enc), *extra])
-        )
+        return latent_train.build_config(["dynamics", "--encoder", str(enc), *extra])
 
     shipped = cfg()
     assert (shipped.dynamics.hidden_dim, shipped.dynamics.n_layers) == (512, 4)

@@ -13,14 +13,13 @@ See ``docs/latent.md`` for the choices and the measured costs.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import shutil
-import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -40,6 +39,16 @@ from ldmg.cubes.latent.data import (
 from ldmg.cubes.latent.dynamics import DynamicsConfig, LatentDynamics
 from ldmg.cubes.latent.encoder import EncoderConfig, ObservationEncoder
 from ldmg.cubes.latent.io import LATENT_CHECKPOINTS, load_encoder, register_kinds
+from ldmg.harness.cli import (
+    CliError,
+    field_flag_prefix,
+    legacy_argv,
+    module_main,
+    option_value,
+    parse_typed,
+    parse_with_config,
+    read_config_arg,
+)
 from ldmg.models.io import read_config, save_checkpoint, write_json
 from ldmg.training.data import fixed_indices
 from ldmg.training.loop import Task, Trainer
@@ -385,132 +394,191 @@ def run_all(
 # ----------------------------------------------------------------------------- command line
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ldmg.cubes.train_cli import _add_common
-
-    sub = parser.add_subparsers(dest="what", metavar="{encoder,dynamics,all}", required=True)
-    e = sub.add_parser("encoder", help="train (image) or fit (state) the encoder phi")
-    _add_common(e)
-    e.add_argument("--phi", choices=("image", "state"), default=None)
-    e.add_argument("--frames", type=int, default=None, help="training frames rendered")
-    e.add_argument("--val-frames", type=int, default=None)
-    e.add_argument("--image-size", type=int, default=None)
-    e.add_argument("--latent-dim", type=int, default=None)
-    e.add_argument("--width", type=int, default=None)
-    e.add_argument("--fg-weight", type=float, default=None)
-    e.add_argument("--patience", type=int, default=None)
-    e.add_argument("--render-workers", type=int, default=2)
-
-    d = sub.add_parser("dynamics", help="train the latent dynamics model h_theta")
-    _add_common(d)
-    d.add_argument("--encoder", default=None, help="the encoder checkpoint (a run's model/)")
-    d.add_argument("--variant", choices=("endpoint", "path"), default=None)
-    d.add_argument("--path-frames", type=int, default=None, help="F of the path variant (4)")
-    d.add_argument("--stride", type=int, default=None, help="cache every N-th frame")
-    d.add_argument("--latent-cache", default=None, help="the cache file (default OUT/...)")
-    d.add_argument("--hidden-dim", type=int, default=None)
-    d.add_argument("--n-layers", type=int, default=None)
-    d.add_argument("--no-k", action="store_true", default=None, help="no noise-level input")
-    d.add_argument("--no-residual", action="store_true", default=None)
-    d.add_argument("--patience", type=int, default=None)
-    d.add_argument("--val-windows", type=int, default=None)
-    d.add_argument("--render-workers", type=int, default=2)
-
-    a = sub.add_parser("all", help="both encoders and all four dynamics models, timed")
-    a.add_argument("--data", default="data/cubes.zarr")
-    a.add_argument("--root", default="runs/latent")
-    a.add_argument("--phis", default="state,image")
-    a.add_argument("--variants", default="endpoint,path")
-    a.add_argument("--encoder-steps", type=int, default=None)
-    a.add_argument("--dynamics-steps", type=int, default=None)
-    a.add_argument("--max-episodes", type=int, default=None, help="dynamics episodes cached")
-    a.add_argument("--threads", type=int, default=2)
-    a.add_argument("--render-workers", type=int, default=2)
-    a.add_argument("--ship", action="store_true", help="copy the models into ldmg/assets")
-    a.add_argument("--no-progress", action="store_true")
+PROG = "python -m ldmg.cubes.latent.train"
+_ALIASES = {"--threads": "--num-threads", "--no-ema": "--no-use-ema", "--no-k": "--no-use-k"}
 
 
-def build_config(args: argparse.Namespace) -> TrainEncoderConfig | TrainDynamicsConfig:
-    from ldmg.cubes.train_cli import _COMMON, _overrides
+@dataclass(frozen=True)
+class EncoderCommand:
+    """Train (image) or fit (state) the encoder phi. The flags are the fields of
+    TrainEncoderConfig and its EncoderConfig; --phi P also sets --out runs/latent/encoder_P
+    (and, for state, --latent-dim 10) unless given. --config FILE.json starts from a
+    training config; flags given as well override it."""
 
-    cls = TrainEncoderConfig if args.what == "encoder" else TrainDynamicsConfig
-    base = cls.from_dict(json.loads(Path(args.config).read_text())) if args.config else cls()
-    top = _overrides(args, [*_COMMON, "patience"])
-    if args.no_ema:
-        top["use_ema"] = False
-    if args.no_progress:
-        top["progress"] = False
-    if args.what == "encoder":
-        top.update(_overrides(args, ["frames", "val_frames"]))
-        model = _overrides(args, ["phi", "image_size", "latent_dim", "width", "fg_weight"])
-        if model.get("phi") == "state":
-            model.setdefault("latent_dim", 10)
-        if model:
-            top["encoder"] = dataclasses.replace(base.encoder, **model)
-        if "out" not in top and model.get("phi"):
-            top["out"] = f"runs/latent/encoder_{model['phi']}"
-        return dataclasses.replace(base, **top)
-    top.update(_overrides(args, ["encoder", "stride", "latent_cache", "val_windows"]))
-    model = _overrides(args, ["hidden_dim", "n_layers"])
-    if args.no_k:
-        model["use_k"] = False
-    if args.no_residual:
-        model["residual"] = False
-    if args.variant is not None or args.path_frames is not None:
-        path = args.variant == "path" or (args.variant is None and args.path_frames)
-        model["n_frames"] = (args.path_frames or 4) if path else 1
-    enc = top.get("encoder", base.encoder)
+    train: TrainEncoderConfig = field(default_factory=TrainEncoderConfig)
+    render_workers: int = 2
+    """render processes"""
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+    config: Path | None = None
+    """a training config JSON to start from (a run's config.json)"""
+
+
+@dataclass(frozen=True)
+class DynamicsCommand:
+    """Train the latent dynamics model h_theta. The flags are the fields of
+    TrainDynamicsConfig and its DynamicsConfig; without --config the shipped settings of the
+    encoder's phi are the defaults (and --out runs/latent/dynamics_PHI_VARIANT). --config
+    FILE.json starts from a training config; flags given as well override it."""
+
+    train: TrainDynamicsConfig = field(default_factory=TrainDynamicsConfig)
+    variant: Literal["endpoint", "path"] | None = None
+    """endpoint (--n-frames 1) or path (--n-frames --path-frames)"""
+    path_frames: int | None = None
+    """F of the path variant (4)"""
+    render_workers: int = 2
+    """render processes"""
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+    config: Path | None = None
+    """a training config JSON to start from (a run's config.json)"""
+
+
+@dataclass(frozen=True)
+class AllCommand:
+    """Both encoders and all four dynamics models, in order, timed. --config FILE.json
+    supplies any option."""
+
+    data: str = "data/cubes.zarr"
+    root: str = "runs/latent"
+    phis: str = "state,image"
+    """comma-separated encoders"""
+    variants: str = "endpoint,path"
+    """comma-separated dynamics variants"""
+    encoder_steps: int | None = None
+    dynamics_steps: int | None = None
+    max_episodes: int | None = None
+    """dynamics episodes cached"""
+    threads: int = 2
+    """torch threads"""
+    render_workers: int = 2
+    """render processes"""
+    ship: bool = False
+    """copy the models into ldmg/assets"""
+    progress: bool = True
+    """show progress bars"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        for text, allowed, what in (
+            (self.phis, ("state", "image"), "phis"),
+            (self.variants, ("endpoint", "path"), "variants"),
+        ):
+            items = [x for x in str(text).split(",") if x]
+            if not items or set(items) - set(allowed):
+                raise ValueError(
+                    f"{what} must be a comma-separated subset of {allowed}, got {text!r}"
+                )
+
+
+def _training_base(cfg_cls: type, argv: list[str]) -> tuple[Any, bool]:
+    data, path = read_config_arg(argv)
+    if path is None:
+        return cfg_cls(), False
+    try:
+        return cfg_cls.from_dict(data), True
+    except (TypeError, ValueError) as err:
+        raise CliError(f"--config {path}: {err}") from None
+
+
+def _replace(obj: Any, where: str, **changes: Any) -> Any:
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValueError as err:
+        raise CliError(field_flag_prefix(str(err))) from None
+
+
+def _encoder_base(argv: list[str]) -> TrainEncoderConfig:
+    base, _ = _training_base(TrainEncoderConfig, argv)
+    phi = option_value(argv, "--phi")
+    if phi in ("image", "state"):
+        latent = 10 if phi == "state" else base.encoder.latent_dim
+        enc = _replace(base.encoder, "--phi", phi=phi, latent_dim=latent)
+        base = _replace(base, "--phi", encoder=enc, out=f"runs/latent/encoder_{phi}")
+    return base
+
+
+def _dynamics_base(argv: list[str]) -> tuple[TrainDynamicsConfig, bool, str]:
+    base, from_file = _training_base(TrainDynamicsConfig, argv)
+    model: dict[str, Any] = {}
+    variant, frames = option_value(argv, "--variant"), option_value(argv, "--path-frames")
+    if variant is not None or frames is not None:
+        try:
+            path = variant == "path" or (variant is None and int(frames or 0))
+            model["n_frames"] = int(frames or 4) if path else 1
+        except ValueError:
+            pass  # tyro names the bad --path-frames
+    enc = option_value(argv, "--encoder") or base.encoder
     phi = "image"
     if (Path(enc) / "config.json").is_file():
         enc_cfg = read_config(enc)["config"]
         model["latent_dim"], phi = enc_cfg["latent_dim"], enc_cfg["phi"]
-    if not args.config:  # the shipped settings of this phi unless given
+    top: dict[str, Any] = {}
+    if not from_file:  # the shipped settings of this phi unless given
         model = {**PHI_DYNAMICS[phi]["model"], **model}
-        if args.max_episodes is None:
-            top["max_episodes"] = PHI_DYNAMICS[phi]["max_episodes"]
+        top["max_episodes"] = PHI_DYNAMICS[phi]["max_episodes"]
     if model:
-        top["dynamics"] = dataclasses.replace(base.dynamics, **model)
-    cfg = dataclasses.replace(base, **top)
-    if "out" not in top and not args.config:  # one run directory per (phi, variant)
-        cfg = dataclasses.replace(cfg, out=f"runs/latent/dynamics_{phi}_{cfg.dynamics.variant}")
-    return cfg
+        top["dynamics"] = _replace(base.dynamics, "--encoder", **model)
+    return _replace(base, "--encoder", **top), from_file, phi
+
+
+def parse(argv: list[str], prog: str = PROG) -> EncoderCommand | DynamicsCommand | AllCommand:
+    """``encoder``, ``dynamics`` or ``all`` (the first word) and its options."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(f"usage: {prog} {{encoder,dynamics,all}} [--help] [FLAGS]\n\n{__doc__}")
+        raise SystemExit(0 if argv else 2)
+    what, rest = argv[0], legacy_argv(argv[1:], _ALIASES, ("--eval-ks",))
+    prog = f"{prog} {what}"
+    if what == "all":
+        return parse_with_config(AllCommand, rest, prog)
+    if what == "encoder":
+        return parse_typed(EncoderCommand, rest, prog, EncoderCommand(train=_encoder_base(rest)))
+    if what != "dynamics":
+        raise CliError(f"choose encoder, dynamics or all, got {what!r}")
+    base, from_file, phi = _dynamics_base(rest)
+    cmd = parse_typed(DynamicsCommand, rest, prog, DynamicsCommand(train=base))
+    if option_value(rest, "--out") is None and not from_file:  # one run directory per model
+        out = f"runs/latent/dynamics_{phi}_{cmd.train.dynamics.variant}"
+        cmd = dataclasses.replace(cmd, train=dataclasses.replace(cmd.train, out=out))
+    return cmd
+
+
+def build_config(argv: list[str]) -> TrainEncoderConfig | TrainDynamicsConfig:
+    """The training config ``python -m ldmg.cubes.latent.train ARGV`` runs."""
+    return parse(argv).train
+
+
+def run(cmd: EncoderCommand | DynamicsCommand | AllCommand) -> int:
+    if isinstance(cmd, AllCommand):
+        over_e = {"steps": cmd.encoder_steps} if cmd.encoder_steps else {}
+        over_d = {"steps": cmd.dynamics_steps} if cmd.dynamics_steps else {}
+        if cmd.max_episodes:
+            over_d["max_episodes"] = cmd.max_episodes
+        result = run_all(
+            cmd.data,
+            cmd.root,
+            tuple(p for p in cmd.phis.split(",") if p),
+            tuple(v for v in cmd.variants.split(",") if v),
+            over_e,
+            over_d,
+            cmd.threads,
+            cmd.render_workers,
+            cmd.progress,
+            cmd.ship,
+        )
+    else:
+        cfg = cmd.train
+        if cmd.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
+            raise CliError(f"--resume but {cfg.out} has no checkpoint")
+        train = train_encoder if isinstance(cmd, EncoderCommand) else train_dynamics
+        result = train(cfg, cmd.render_workers)
+    print(json.dumps(result, indent=2, sort_keys=True, default=str))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m ldmg.cubes.latent.train", description=__doc__)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    name = f"ldmg.cubes.latent.train {args.what}"
-    try:
-        if args.what == "all":
-            over_e = {"steps": args.encoder_steps} if args.encoder_steps else {}
-            over_d = {"steps": args.dynamics_steps} if args.dynamics_steps else {}
-            if args.max_episodes:
-                over_d["max_episodes"] = args.max_episodes
-            result = run_all(
-                args.data,
-                args.root,
-                tuple(p for p in args.phis.split(",") if p),
-                tuple(v for v in args.variants.split(",") if v),
-                over_e,
-                over_d,
-                args.threads,
-                args.render_workers,
-                not args.no_progress,
-                args.ship,
-            )
-        else:
-            cfg = build_config(args)
-            if args.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
-                print(f"{name}: --resume but {cfg.out} has no checkpoint", file=sys.stderr)
-                return 2
-            run = train_encoder if args.what == "encoder" else train_dynamics
-            result = run(cfg, args.render_workers)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"{name}: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps(result, indent=2, sort_keys=True, default=str))
-    return 0
+    return module_main(PROG, parse, run, argv)
 
 
 if __name__ == "__main__":
