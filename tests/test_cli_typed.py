@@ -395,3 +395,68 @@ def test_study_flags_config_and_errors(tmp_path, capsys):
     ):
         assert study.main(flags) == 2
         _one_line(capsys, study.PROG, needle)
+
+
+# -- the python -m commands ----------------------------------------------------------------
+def _modules():
+    from ldmg.cubes import expert, perf, perf_render, training_report, vector
+    from ldmg.cubes.latent import heldout
+    from ldmg.cubes.latent import train as latent_train
+    from ldmg.perf import rules
+
+    req = ["--dynamics", "d", "--latent-cache", "c"]
+    # (module, leading argv, the command class, required fields, a flag and its value)
+    return [
+        (perf, [], perf.PerfCommand, {}, ("--runs", "7"), ("--runs", "0")),
+        (perf_render, [], perf_render.PerfRenderCommand, {}, ("--size", "16"), ("--size", "0")),
+        (vector, [], vector.VectorCheckCommand, {}, ("--num-envs", "5"), ("--num-envs", "x")),
+        (expert, [], expert.ExpertCommand, {}, ("--layouts", "3"), ("--protocol", "x")),
+        (rules, [], rules.RulesBenchCommand, {}, ("--batch", "4"), ("--min-run-time", "0")),
+        (heldout, req, heldout.HeldoutCommand, {"dynamics": Path("d"), "latent_cache": Path("c")},
+         ("--val-windows", "9"), ("--ks", "0,x")),
+        (training_report, ["policy"], training_report.PolicyReportCommand, {},
+         ("--runs", "3"), ("--substeps", "0")),
+        (training_report, ["classifier", "--classifier", "a=b"],
+         training_report.ClassifierReportCommand, {"classifier": ("a=b",)},
+         ("--windows", "5"), ("--windows", "-1")),
+        (latent_train, ["all"], latent_train.AllCommand, {}, ("--threads", "1"),
+         ("--phis", "nope")),
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("i", range(9))
+def test_python_m_commands_parse_config_and_fail_in_one_line(i, tmp_path, capsys):
+    import dataclasses
+
+    mod, lead, cls, req, (flag, value), (bad, bad_value) = _modules()[i]
+    d = mod.parse(list(lead))
+    assert d == cls(**req)  # the defaults are the config's
+    name = flag.lstrip("-").replace("-", "_")
+    c = mod.parse([*lead, flag, value])
+    assert getattr(c, name) == type(getattr(d, name))(value)
+    assert dataclasses.replace(c, **{name: getattr(d, name)}) == d  # only that flag moved
+    (tmp_path / "c.json").write_text(json.dumps({name: type(getattr(d, name))(value)}))
+    assert (
+        getattr(mod.parse([*lead, "--config", str(tmp_path / "c.json")]), name) == c.__dict__[name]
+    )
+    assert mod.main([*lead, bad, bad_value]) == 2
+    _one_line(capsys, mod.PROG, bad)
+    assert mod.main([*lead, "--bogus"]) == 2
+    _one_line(capsys, mod.PROG, "--bogus")
+
+
+def test_heldout_keeps_comma_separated_ks_and_expert_no_checks():
+    from ldmg.cubes import expert
+    from ldmg.cubes.latent import heldout
+    from ldmg.cubes.protocol import PROTOCOLS
+
+    argv = ["--dynamics", "d", "--latent-cache", "c", "--ks", "0,50"]
+    assert heldout.parse(argv).ks == (0, 50)
+    assert heldout.parse([*argv[:4], "--ks", "10", "20"]).ks == (10, 20)
+    assert expert.parse(["--no-checks", "--blockade"]) == expert.ExpertCommand(
+        checks=False, blockade=True
+    )
+    import typing
+
+    hints = typing.get_type_hints(expert.ExpertCommand)
+    assert set(typing.get_args(hints["protocol"])) == set(PROTOCOLS)

@@ -528,10 +528,11 @@ def parse(argv: list[str], prog: str = PROG) -> EncoderCommand | DynamicsCommand
     if not argv or argv[0] in ("-h", "--help"):
         print(f"usage: {prog} {{encoder,dynamics,all}} [--help] [FLAGS]\n\n{__doc__}")
         raise SystemExit(0 if argv else 2)
-    what, rest = argv[0], legacy_argv(argv[1:], _ALIASES, ("--eval-ks",))
+    what, rest = argv[0], argv[1:]
     prog = f"{prog} {what}"
     if what == "all":
         return parse_with_config(AllCommand, rest, prog)
+    rest = legacy_argv(rest, _ALIASES, ("--eval-ks",))
     if what == "encoder":
         return parse_typed(EncoderCommand, rest, prog, EncoderCommand(train=_encoder_base(rest)))
     if what != "dynamics":
