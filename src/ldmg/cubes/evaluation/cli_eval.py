@@ -6,7 +6,6 @@ and intervals) and DIR/table.md (the paper's Table I layout).
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -22,7 +21,13 @@ from ldmg.cubes.layouts import Layout, get_layout
 from ldmg.cubes.oracle import OracleConfig, OracleScorerFactory
 from ldmg.cubes.protocol import get_protocol
 from ldmg.harness.cells import Cell, run_cells
-from ldmg.harness.cli import CliError, parse_with_config, read_config_arg, to_jsonable
+from ldmg.harness.cli import (
+    CliError,
+    option_value,
+    parse_with_config,
+    read_config_arg,
+    to_jsonable,
+)
 from ldmg.harness.results import (
     environment_info,
     format_table,
@@ -118,10 +123,7 @@ def parse(argv: list[str], prog: str = "ldmg eval") -> EvalCommand:
     file's) picks the defaults of the settings it decides (scale, negatives, contact, layout
     draws); a file's or a flag's value overrides them."""
     data, _ = read_config_arg(argv)
-    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--protocol", default=None, nargs="?")
-    known, _ = pre.parse_known_args(argv)
-    protocol = known.protocol or data.get("protocol", "ldmg")
+    protocol = option_value(argv, "--protocol") or data.get("protocol", "ldmg")
     try:
         get_protocol(protocol)
     except (KeyError, ValueError):
