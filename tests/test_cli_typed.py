@@ -336,7 +336,7 @@ def test_reproduce_and_study_take_the_executor_flags_of_eval(tmp_path, capsys):
     for parse in (cli_reproduce.parse, study.parse):
         d = parse([])
         assert d.execution == ExecutorOptions() == ExecutorOptions("local", 2, None)
-        assert (e.executor, e.workers, e.address) == ("local", 2, None)  # eval's defaults
+        assert e.execution == d.execution  # eval's: one declaration, ExecutorOptions
         argv = ["--executor", "ray", "--workers", "3", "--address", "127.0.0.1:6379"]
         assert parse(argv).execution == ExecutorOptions("ray", 3, "127.0.0.1:6379")
         (tmp_path / "c.json").write_text(json.dumps({"execution": {"executor": "ray"}}))
@@ -460,3 +460,18 @@ def test_heldout_keeps_comma_separated_ks_and_expert_no_checks():
 
     hints = typing.get_type_hints(expert.ExpertCommand)
     assert set(typing.get_args(hints["protocol"])) == set(PROTOCOLS)
+
+
+def test_eval_reads_the_executor_keys_of_older_config_files(tmp_path):
+    """results.json's config["cli"] held executor, workers and address at the top level
+    before they moved into ExecutorOptions; such a file still gives the same run."""
+    from ldmg.cubes.evaluation import cli_eval
+    from ldmg.harness.executors import ExecutorOptions
+
+    old = {"layout": ["diagonal"], "out": "o", "executor": "ray", "workers": 3, "address": None}
+    (tmp_path / "c.json").write_text(json.dumps(old))
+    c = cli_eval.parse(["--config", str(tmp_path / "c.json")])
+    assert c.execution == ExecutorOptions("ray", 3, None) and c.layout == ("diagonal",)
+    assert cli_eval.parse(["--config", str(tmp_path / "c.json"), "--workers", "4"]).execution == (
+        ExecutorOptions("ray", 4, None)
+    )

@@ -23,17 +23,23 @@ from ldmg.cubes.protocol import get_protocol
 from ldmg.harness.cells import Cell, run_cells
 from ldmg.harness.cli import (
     CliError,
+    from_dict,
     option_value,
-    parse_with_config,
+    parse_typed,
     read_config_arg,
     to_jsonable,
 )
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import (
     environment_info,
     format_table,
     table_caption,
     write_results,
 )
+
+# ``--config`` files written before the executor flags moved into ExecutorOptions hold them
+# at the top level.
+EXECUTION_KEYS = ("executor", "workers", "address")
 
 
 @dataclass(frozen=True)
@@ -93,12 +99,8 @@ class EvalCommand:
     """show progress bars"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
-    executor: Literal["local", "ray"] = "local"
-    """run the cells in this process, or as Ray tasks (the ray extra; classifier scorer)"""
-    workers: int = 2
-    """Ray workers (CPUs) of a local cluster; with --address, tasks in flight"""
-    address: str | None = None
-    """join a running Ray cluster at HOST:PORT instead of starting one (see docs/ray.md)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor ray: the classifier scorer, without --diagnostics)"""
 
     def __post_init__(self) -> None:
         if isinstance(self.methods, str):
@@ -110,8 +112,6 @@ class EvalCommand:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
         if isinstance(self.threads, int) and self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
-        if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
-            raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
 
     @property
     def method_list(self) -> list[str]:
@@ -122,7 +122,11 @@ def parse(argv: list[str], prog: str = "ldmg eval") -> EvalCommand:
     """``ldmg eval``'s options from ``argv`` (and ``--config``). The protocol (a flag or the
     file's) picks the defaults of the settings it decides (scale, negatives, contact, layout
     draws); a file's or a flag's value overrides them."""
-    data, _ = read_config_arg(argv)
+    data, path = read_config_arg(argv)
+    data = dict(data)
+    moved = {k: data.pop(k) for k in EXECUTION_KEYS if k in data}  # files written before
+    if moved:  # the executor flags moved into ExecutorOptions
+        data["execution"] = {**moved, **data.get("execution", {})}
     protocol = option_value(argv, "--protocol") or data.get("protocol", "ldmg")
     try:
         get_protocol(protocol)
@@ -133,7 +137,8 @@ def parse(argv: list[str], prog: str = "ldmg eval") -> EvalCommand:
         out=tyro.MISSING,
         settings=EvalSettings.for_protocol(protocol),
     )
-    return parse_with_config(EvalCommand, argv, prog, base=base)
+    default = from_dict(base, data, f"--config {path}")
+    return parse_typed(EvalCommand, argv, prog, default=default)
 
 
 def run_eval(
@@ -178,8 +183,6 @@ def run_eval(
 def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[dict]:
     """Every (layout, method) cell as a Ray task (:func:`run_cell_spec`); finished cells are
     kept in OUT/cells/, so a killed run resumes. Same results as the local executor."""
-    from ldmg.harness.executors import RayExecutor
-
     if cmd.scorer.scorer != "classifier" or cmd.diagnostics:
         raise CliError("--executor ray: runs the classifier scorer without --diagnostics only")
     settings = cmd.settings.to_dict()
@@ -208,7 +211,7 @@ def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[
         rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
         print(f"{d['layout']:>16s} {d['method']:>12s}: {rates}  ({d['wall_s']:.1f} s)", flush=True)
 
-    with RayExecutor(cmd.workers, cmd.address, max(1, cmd.threads)) as ex:
+    with cmd.execution.open(max(1, cmd.threads)) as ex:
         done, _ = run_cells(cells, run_cell_spec, cmd.out, same=same, executor=ex, on_done=show)
     return done
 
@@ -241,7 +244,7 @@ def main(cmd: EvalCommand) -> int:
         "environment": environment_info(),
         "cli": to_jsonable(cmd, skip=("config",)),  # ldmg eval --config reads this back
     }
-    if cmd.executor == "ray":
+    if cmd.execution.executor == "ray":
         cells, diag = _run_on_ray(cmd, methods, [lay.name for lay in layouts]), {}
     else:
         cells, diag = run_eval(
