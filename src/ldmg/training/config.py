@@ -24,26 +24,40 @@ class TrainCommon:
         fields (see :mod:`ldmg.cubes.protocol`).
     """
 
+    # The comments after the fields are ``ldmg train``'s help text (tyro reads them).
     data: str = "data/cubes.zarr"
+    """the CubeTouch zarr store"""
     out: str = "runs/run"
+    """the run directory (checkpoints, metrics.jsonl); one holding a checkpoint is resumed"""
     steps: int = 20_000
+    """optimiser steps (linear warm-up, then cosine decay to 0)"""
     batch_size: int = 256
     lr: float = 1e-3
+    """peak learning rate (AdamW)"""
     weight_decay: float = 1e-6
     warmup_steps: int = 500
     seed: int = 0
     val_fraction: float = 0.1
+    """held-out share of the layouts"""
     split_seed: int = 0
+    """seed of the layout split"""
     max_episodes: int | None = None
+    """use only the first N episodes (None: all)"""
     log_every: int = 100
     eval_every: int = 1000
     checkpoint_every: int = 1000
+    """a multiple of --log-every"""
     use_ema: bool = True
+    """keep EMA weights (--no-ema: none)"""
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     num_threads: int = 1
+    """torch CPU threads (also --threads)"""
     progress: bool = True
+    """show a progress bar"""
     protocol: str | None = None
+    """a protocol preset (ldmg or dynaguide): sets the model's protocol choices (chunk
+    alignment; classifier: k input and loss) and is recorded; flags given override them"""
 
     def _validate_common(self) -> None:
         check_int("steps", self.steps, 1)

@@ -482,7 +482,8 @@ def _training_base(cfg_cls: type, argv: list[str]) -> tuple[Any, bool]:
         raise CliError(f"--config {path}: {err}") from None
 
 
-def _replace(obj: Any, where: str, **changes: Any) -> Any:
+def _replace(obj: Any, **changes: Any) -> Any:
+    """``dataclasses.replace``; a config's ValueError is a one-line error naming its flag."""
     try:
         return dataclasses.replace(obj, **changes)
     except ValueError as err:
@@ -494,8 +495,8 @@ def _encoder_base(argv: list[str]) -> TrainEncoderConfig:
     phi = option_value(argv, "--phi")
     if phi in ("image", "state"):
         latent = 10 if phi == "state" else base.encoder.latent_dim
-        enc = _replace(base.encoder, "--phi", phi=phi, latent_dim=latent)
-        base = _replace(base, "--phi", encoder=enc, out=f"runs/latent/encoder_{phi}")
+        enc = _replace(base.encoder, phi=phi, latent_dim=latent)
+        base = _replace(base, encoder=enc, out=f"runs/latent/encoder_{phi}")
     return base
 
 
@@ -519,8 +520,8 @@ def _dynamics_base(argv: list[str]) -> tuple[TrainDynamicsConfig, bool, str]:
         model = {**PHI_DYNAMICS[phi]["model"], **model}
         top["max_episodes"] = PHI_DYNAMICS[phi]["max_episodes"]
     if model:
-        top["dynamics"] = _replace(base.dynamics, "--encoder", **model)
-    return _replace(base, "--encoder", **top), from_file, phi
+        top["dynamics"] = _replace(base.dynamics, **model)
+    return _replace(base, **top), from_file, phi
 
 
 def parse(argv: list[str], prog: str = PROG) -> EncoderCommand | DynamicsCommand | AllCommand:
