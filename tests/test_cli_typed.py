@@ -183,3 +183,295 @@ def test_help(capsys, name, flags):
     out = capsys.readouterr().out
     for flag in flags:
         assert flag in out
+
+
+# -- ldmg train ----------------------------------------------------------------------------
+def test_train_defaults_are_the_configs_and_flags_override():
+    from ldmg.cubes import train_cli
+    from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
+
+    p, c = train_cli.parse(["policy"]), train_cli.parse(["classifier"])
+    assert p.train == TrainPolicyConfig() and c.train == TrainClassifierConfig()
+    assert (p.resume, p.config, c.resume) == (False, None, False)
+    p = train_cli.parse(["policy", "--steps", "7", "--kernel-size", "3", "--resume"])
+    assert (p.train.steps, p.train.policy.kernel_size, p.resume) == (7, 3, True)
+
+
+def test_train_keeps_the_old_spellings():
+    """The two command lines of the running DynaGuide-protocol trainings, and every old
+    flag whose generated name differs."""
+    import dataclasses
+
+    from ldmg.cubes import train_cli
+    from ldmg.cubes.protocol import apply_protocol
+    from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
+
+    common = "--protocol dynaguide --data D --out O --lr 1e-3 --warmup-steps 500 --eval-every"
+    common += " 1000 --checkpoint-every 1000 --seed 0 --threads 1 --no-progress"
+    pol = "policy --steps 10000 --batch-size 128 --down-dims 32,64,128 " + common
+    clf = "classifier --steps 15000 --batch-size 256 --hidden-dim 512 --val-windows 10000 "
+    p, c = train_cli.build_config(pol.split()), train_cli.build_config((clf + common).split())
+    same = {"data": "D", "out": "O", "lr": 1e-3, "warmup_steps": 500, "eval_every": 1000}
+    same |= {"checkpoint_every": 1000, "seed": 0, "num_threads": 1, "progress": False}
+    base = apply_protocol(TrainPolicyConfig(), "dynaguide")
+    policy = dataclasses.replace(base.policy, down_dims=(32, 64, 128))
+    assert p == dataclasses.replace(base, **same, steps=10000, batch_size=128, policy=policy)
+    base = apply_protocol(TrainClassifierConfig(), "dynaguide")
+    model = dataclasses.replace(base.classifier, hidden_dim=512)
+    expected = dataclasses.replace(
+        base, **same, steps=15000, batch_size=256, val_windows=10000, classifier=model
+    )
+    assert c == expected
+    c = train_cli.build_config(["classifier", "--no-k", "--obs-only", "--no-ema", "--loss", "ce"])
+    assert (c.classifier.use_k, c.classifier.use_chunk, c.use_ema, c.classifier.loss) == (
+        False,
+        False,
+        False,
+        "ce",
+    )
+    p = train_cli.build_config(["policy", "--no-ema", "--threads", "3", "--down-dims", "16", "32"])
+    assert (p.use_ema, p.num_threads, p.policy.down_dims) == (False, 3, (16, 32))
+    assert train_cli.build_config(["policy", "--down-dims=16,32"]).policy.down_dims == (16, 32)
+
+
+def test_train_config_file_then_protocol_then_flags(tmp_path):
+    from ldmg.cubes import train_cli
+    from ldmg.training.config import TrainClassifierConfig
+
+    cfg = TrainClassifierConfig(steps=11, patience=3)
+    (tmp_path / "c.json").write_text(json.dumps(cfg.to_dict()))
+    argv = ["classifier", "--config", str(tmp_path / "c.json"), "--protocol", "dynaguide"]
+    c = train_cli.build_config([*argv, "--patience", "5"])
+    assert (c.steps, c.patience, c.classifier.loss, c.protocol) == (
+        11,
+        5,
+        "softmax_ce",
+        "dynaguide",
+    )
+    assert train_cli.build_config(argv[:3]) == cfg
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["policy", "--lr", "-1"], "--lr: lr must be"),
+        (["policy", "--steps", "x"], "--steps"),
+        (["classifier", "--loss", "bad"], "--loss: loss must be one of"),
+        (["policy", "--obs-only"], "--obs-only"),
+        (["policy", "--protocol", "nope"], "--protocol: invalid choice"),
+        (["policy", "--down-dims", "32,64,x"], "--down-dims"),
+        (["nope"], "choose policy or classifier"),
+        (["policy", "--config", "/no/such.json"], "--config"),
+    ],
+)
+def test_train_errors_are_one_line(capsys, flags, needle):
+    assert cli.main(["train", *flags]) == 2
+    _one_line(capsys, "ldmg train", needle)
+
+
+def test_train_resume_without_a_checkpoint_is_one_line(tmp_path, capsys):
+    assert cli.main(["train", "policy", "--out", str(tmp_path / "r"), "--resume"]) == 2
+    _one_line(capsys, "ldmg train", "--resume")
+
+
+# -- ldmg conditions -----------------------------------------------------------------------
+def test_conditions_flags_config_and_errors(tmp_path, capsys):
+    import typing
+
+    from ldmg.cubes.constants import CUBE_NAMES
+    from ldmg.cubes.latent import cli_conditions as cc
+    from ldmg.cubes.latent.encoder import PHIS
+
+    d = cc.parse(["--layout", "diagonal"])
+    assert d == cc.ConditionsCommand(layout="diagonal")
+    assert (d.outcome, d.n, d.seed, d.tries, d.out, d.png, d.phi, d.encoder) == (
+        (),
+        20,
+        0,
+        10,
+        None,
+        None,
+        None,
+        None,
+    )
+    c = cc.parse(
+        [
+            "--layout",
+            "x",
+            "--outcome",
+            "blue",
+            "--outcome",
+            "red",
+            "--n",
+            "3",
+            "--phi",
+            "image",
+            "--out",
+            "o.json",
+        ]
+    )
+    assert (c.outcome, c.n, c.phi, c.out) == (("blue", "red"), 3, "image", Path("o.json"))
+    (tmp_path / "c.json").write_text(json.dumps({"layout": "diagonal", "n": 4, "outcome": ["red"]}))
+    c = cc.parse(["--config", str(tmp_path / "c.json"), "--seed", "2"])
+    assert (c.layout, c.n, c.outcome, c.seed) == ("diagonal", 4, ("red",), 2)
+    hints = typing.get_type_hints(cc.ConditionsCommand)
+    assert typing.get_args(typing.get_args(hints["outcome"])[0]) == CUBE_NAMES  # the choices
+    assert typing.get_args(typing.get_args(hints["phi"])[0]) == PHIS
+    for flags, needle in (
+        ([], "--layout"),
+        (["--layout", "x", "--n", "0"], "--n: n must be >= 1"),
+        (["--layout", "x", "--outcome", "pink"], "--outcome: invalid choice"),
+    ):
+        assert cli.main(["conditions", *flags]) == 2
+        _one_line(capsys, "ldmg conditions", needle)
+
+
+# -- the executor flags of ldmg reproduce and the latent study -----------------------------
+def test_reproduce_and_study_take_the_executor_flags_of_eval(tmp_path, capsys):
+    from ldmg.cubes.evaluation import cli_eval
+    from ldmg.cubes.latent import study
+    from ldmg.harness.executors import ExecutorOptions
+
+    e = cli_eval.parse(["--layout", "diagonal", "--out", "o"])
+    for parse in (cli_reproduce.parse, study.parse):
+        d = parse([])
+        assert d.execution == ExecutorOptions() == ExecutorOptions("local", 2, None)
+        assert e.execution == d.execution  # eval's: one declaration, ExecutorOptions
+        argv = ["--executor", "ray", "--workers", "3", "--address", "127.0.0.1:6379"]
+        assert parse(argv).execution == ExecutorOptions("ray", 3, "127.0.0.1:6379")
+        (tmp_path / "c.json").write_text(json.dumps({"execution": {"executor": "ray"}}))
+        c = parse(["--config", str(tmp_path / "c.json"), "--workers", "5"])
+        assert c.execution == ExecutorOptions("ray", 5, None)
+    assert cli_reproduce.parse(["--ablation", "--executor", "ray"]).ablation
+    for flags, needle in (
+        (["--executor", "dask"], "--executor: invalid choice"),
+        (["--workers", "0"], "--workers: workers must be in [1, 4096]"),
+        (["--workers", "x"], "--workers"),
+    ):
+        assert cli.main(["reproduce", *flags]) == 2
+        _one_line(capsys, "ldmg reproduce", needle)
+        assert study.main(flags) == 2
+        _one_line(capsys, study.PROG, needle)
+
+
+# -- python -m ldmg.cubes.latent.study -----------------------------------------------------
+def test_study_flags_config_and_errors(tmp_path, capsys):
+    from ldmg.cubes.latent import study
+
+    d = study.parse([])
+    assert d == study.StudyCommand()
+    assert (d.runs, d.seed, d.out, d.part, d.horizon, d.shard, d.threads) == (
+        200,
+        0,
+        Path("results/latent"),
+        "all",
+        400,
+        "0/1",
+        1,
+    )
+    assert (d.modes, d.layouts) == (",".join(study.MODES), ",".join(study.LAYOUTS))
+    assert (d.assemble_only, d.figure, d.progress) == (False, True, True)
+    argv = ["--runs", "3", "--part", "main", "--modes", "classifier", "--methods", "none,ldmg"]
+    argv += ["--assemble-only", "--no-figure", "--no-progress", "--shard", "1/2"]
+    c = study.parse(argv)
+    assert (c.runs, c.part, c.modes, c.methods, c.assemble_only, c.figure, c.progress) == (
+        3,
+        "main",
+        "classifier",
+        "none,ldmg",
+        True,
+        False,
+        False,
+    )
+    (tmp_path / "c.json").write_text(json.dumps({"runs": 4, "horizon": 20, "part": "sigma"}))
+    c = study.parse(["--config", str(tmp_path / "c.json"), "--runs", "9"])
+    assert (c.runs, c.horizon, c.part) == (9, 20, "sigma")
+    for flags, needle in (
+        (["--runs", "0"], "--runs: runs must be >= 1"),
+        (["--part", "x"], "--part: invalid choice"),
+        (["--modes", "nope"], "--modes: unknown"),
+        (["--shard", "2/2"], "shard must be I/N"),
+        (["--horizon", "x"], "--horizon"),
+    ):
+        assert study.main(flags) == 2
+        _one_line(capsys, study.PROG, needle)
+
+
+# -- the python -m commands ----------------------------------------------------------------
+def _modules():
+    from ldmg.cubes import expert, perf, perf_render, training_report, vector
+    from ldmg.cubes.latent import heldout
+    from ldmg.cubes.latent import train as latent_train
+    from ldmg.perf import rules
+
+    req = ["--dynamics", "d", "--latent-cache", "c"]
+    # (module, leading argv, the command class, required fields, a flag and its value)
+    return [
+        (perf, [], perf.PerfCommand, {}, ("--runs", "7"), ("--runs", "0")),
+        (perf_render, [], perf_render.PerfRenderCommand, {}, ("--size", "16"), ("--size", "0")),
+        (vector, [], vector.VectorCheckCommand, {}, ("--num-envs", "5"), ("--num-envs", "x")),
+        (expert, [], expert.ExpertCommand, {}, ("--layouts", "3"), ("--protocol", "x")),
+        (rules, [], rules.RulesBenchCommand, {}, ("--batch", "4"), ("--min-run-time", "0")),
+        (heldout, req, heldout.HeldoutCommand, {"dynamics": Path("d"), "latent_cache": Path("c")},
+         ("--val-windows", "9"), ("--ks", "0,x")),
+        (training_report, ["policy"], training_report.PolicyReportCommand, {},
+         ("--runs", "3"), ("--substeps", "0")),
+        (training_report, ["classifier", "--classifier", "a=b"],
+         training_report.ClassifierReportCommand, {"classifier": ("a=b",)},
+         ("--windows", "5"), ("--windows", "-1")),
+        (latent_train, ["all"], latent_train.AllCommand, {}, ("--threads", "1"),
+         ("--phis", "nope")),
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("i", range(9))
+def test_python_m_commands_parse_config_and_fail_in_one_line(i, tmp_path, capsys):
+    import dataclasses
+
+    mod, lead, cls, req, (flag, value), (bad, bad_value) = _modules()[i]
+    d = mod.parse(list(lead))
+    assert d == cls(**req)  # the defaults are the config's
+    name = flag.lstrip("-").replace("-", "_")
+    c = mod.parse([*lead, flag, value])
+    assert getattr(c, name) == type(getattr(d, name))(value)
+    assert dataclasses.replace(c, **{name: getattr(d, name)}) == d  # only that flag moved
+    (tmp_path / "c.json").write_text(json.dumps({name: type(getattr(d, name))(value)}))
+    assert (
+        getattr(mod.parse([*lead, "--config", str(tmp_path / "c.json")]), name) == c.__dict__[name]
+    )
+    assert mod.main([*lead, bad, bad_value]) == 2
+    _one_line(capsys, mod.PROG, bad)
+    assert mod.main([*lead, "--bogus"]) == 2
+    _one_line(capsys, mod.PROG, "--bogus")
+
+
+def test_heldout_keeps_comma_separated_ks_and_expert_no_checks():
+    from ldmg.cubes import expert
+    from ldmg.cubes.latent import heldout
+    from ldmg.cubes.protocol import PROTOCOLS
+
+    argv = ["--dynamics", "d", "--latent-cache", "c", "--ks", "0,50"]
+    assert heldout.parse(argv).ks == (0, 50)
+    assert heldout.parse([*argv[:4], "--ks", "10", "20"]).ks == (10, 20)
+    assert expert.parse(["--no-checks", "--blockade"]) == expert.ExpertCommand(
+        checks=False, blockade=True
+    )
+    import typing
+
+    hints = typing.get_type_hints(expert.ExpertCommand)
+    assert set(typing.get_args(hints["protocol"])) == set(PROTOCOLS)
+
+
+def test_eval_reads_the_executor_keys_of_older_config_files(tmp_path):
+    """results.json's config["cli"] held executor, workers and address at the top level
+    before they moved into ExecutorOptions; such a file still gives the same run."""
+    from ldmg.cubes.evaluation import cli_eval
+    from ldmg.harness.executors import ExecutorOptions
+
+    old = {"layout": ["diagonal"], "out": "o", "executor": "ray", "workers": 3, "address": None}
+    (tmp_path / "c.json").write_text(json.dumps(old))
+    c = cli_eval.parse(["--config", str(tmp_path / "c.json")])
+    assert c.execution == ExecutorOptions("ray", 3, None) and c.layout == ("diagonal",)
+    assert cli_eval.parse(["--config", str(tmp_path / "c.json"), "--workers", "4"]).execution == (
+        ExecutorOptions("ray", 4, None)
+    )
