@@ -38,10 +38,15 @@ GOLDEN_SHARD = "06ea25924db313b0"  # collect_shard(7, 1, 12)
 GOLDEN_ENV = "2930fd49bc270fed"  # _env_rollouts()
 
 
+# The built-in layouts of that commit (later ones, e.g. the designed geometry layouts, are not
+# part of the golden digest).
+GOLDEN_LAYOUTS = ("cube_blockade", "diagonal", "early_decision", "late_decision", "random")
+
+
 def _env_rollouts(**env_kwargs) -> dict[str, np.ndarray]:
-    """Three episodes of random actions on every built-in layout (draws, physics, contacts)."""
+    """Three episodes of random actions on each golden layout (draws, physics, contacts)."""
     out = {}
-    for name in sorted(LAYOUTS):
+    for name in GOLDEN_LAYOUTS:
         env = CubeTouchEnv("state", name, max_episode_steps=60, **env_kwargs)
         rng = np.random.default_rng(0)
         rows = []
