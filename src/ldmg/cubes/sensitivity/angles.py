@@ -60,6 +60,7 @@ from ldmg.cubes.sensitivity.cells import (
 from ldmg.cubes.vector import make_batch_env
 from ldmg.harness.cells import Cell, parse_shard, run_cells
 from ldmg.harness.cli import parse_with_config, to_jsonable
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import CellResult, environment_info, write_results
 from ldmg.harness.runner import BatchEnv, BatchStep, run_episodes
 from ldmg.perturb import normal_angles
@@ -439,12 +440,8 @@ class AnglesCommand:
     """run nothing; assemble the finished cells"""
     progress: bool = True
     """print a line per finished cell"""
-    executor: Literal["local", "ray"] = "local"
-    """run the cells in this process, or as Ray tasks (the ray extra)"""
-    workers: int = 2
-    """Ray workers (CPUs) of a local cluster; with --address, tasks in flight"""
-    address: str | None = None
-    """join a running Ray cluster at HOST:PORT instead of starting one (docs/ray.md)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor local|ray, --workers N, --address HOST:PORT)"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
 
@@ -459,8 +456,6 @@ class AnglesCommand:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
         if isinstance(self.threads, int) and self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
-        if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
-            raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
         if isinstance(self.shard, str):
             parse_shard(self.shard)
 
@@ -502,7 +497,7 @@ def main(cmd: AnglesCommand) -> int:
         if cmd.progress:
             print(cell_line(d), flush=True)
 
-    with executor_for(cmd.executor, cmd.workers, cmd.address, cmd.threads) as ex:
+    with executor_for(cmd.execution, cmd.threads) as ex:
         done, complete = run_cells(
             cells,
             run_angle_cell,

@@ -37,7 +37,7 @@ from ldmg.cubes.latent.io import load_latent_models
 from ldmg.cubes.latent.scorer import LatentScorerFactory
 from ldmg.cubes.layouts import Layout, get_layout
 from ldmg.cubes.oracle import OracleConfig, OracleScorerFactory
-from ldmg.harness.executors import Executor, LocalExecutor, RayExecutor
+from ldmg.harness.executors import Executor, ExecutorOptions
 from ldmg.models.io import (
     default_classifier_path,
     default_policy_path,
@@ -243,15 +243,10 @@ def parse_names(text: str, field: str, allowed: tuple[str, ...]) -> tuple[str, .
 
 
 @contextlib.contextmanager
-def executor_for(kind: str, workers: int, address: str | None, threads: int) -> Iterator[Executor]:
-    """The local executor (torch threads set here when ``threads`` > 0), or a Ray one of
-    ``workers`` CPUs (``threads`` torch threads per task, at least 1), closed afterwards."""
-    if kind == "local":
-        if threads:
-            torch.set_num_threads(threads)
-        yield LocalExecutor()
-        return
-    if kind != "ray":
-        raise ValueError(f"executor must be local or ray, got {kind!r}")
-    with RayExecutor(workers, address, max(1, threads)) as ex:
+def executor_for(execution: ExecutorOptions, threads: int) -> Iterator[Executor]:
+    """The executor ``execution`` names: local (torch threads set here when ``threads`` > 0)
+    or Ray (``threads`` torch threads per task, at least 1), closed afterwards."""
+    if execution.executor == "local" and threads:
+        torch.set_num_threads(threads)
+    with execution.open(max(1, threads)) as ex:
         yield ex

@@ -57,6 +57,7 @@ from ldmg.cubes.sensitivity.cells import (
 )
 from ldmg.harness.cells import Cell, parse_shard, run_cells
 from ldmg.harness.cli import parse_with_config, to_jsonable
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import environment_info, method_label, write_results
 from ldmg.harness.stats import pct
 
@@ -135,12 +136,8 @@ class ScaleCommand:
     """run nothing; assemble the finished cells"""
     progress: bool = True
     """print a line per finished cell"""
-    executor: Literal["local", "ray"] = "local"
-    """run the cells in this process, or as Ray tasks (the ray extra)"""
-    workers: int = 2
-    """Ray workers (CPUs) of a local cluster; with --address, tasks in flight"""
-    address: str | None = None
-    """join a running Ray cluster at HOST:PORT instead of starting one (docs/ray.md)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor local|ray, --workers N, --address HOST:PORT)"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
 
@@ -159,8 +156,6 @@ class ScaleCommand:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         if isinstance(self.threads, int) and self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
-        if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
-            raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
         if isinstance(self.shard, str):
             parse_shard(self.shard)
 
@@ -314,7 +309,7 @@ def main(cmd: ScaleCommand) -> int:
             print(f"{cell.key}: {cell_line(d)}", flush=True)
 
     cells1 = stage1_cells(cmd)
-    with executor_for(cmd.executor, cmd.workers, cmd.address, cmd.threads) as ex:
+    with executor_for(cmd.execution, cmd.threads) as ex:
         kw = {"shard": shard, "same": same_spec, "executor": ex, "on_done": show}
         done1, complete1 = run_cells(
             cells1, run_study_cell, cmd.out, assemble_only=cmd.assemble_only, **kw

@@ -55,6 +55,7 @@ from ldmg.cubes.sensitivity.cells import (
 )
 from ldmg.harness.cells import Cell, parse_shard, run_cells
 from ldmg.harness.cli import CliError, parse_with_config, to_jsonable
+from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import environment_info, method_label, write_results
 from ldmg.harness.stats import pct
 
@@ -102,12 +103,8 @@ class SweepCommand:
     """run nothing; assemble the finished cells"""
     progress: bool = True
     """print a line per finished cell"""
-    executor: Literal["local", "ray"] = "local"
-    """run the cells in this process, or as Ray tasks (the ray extra)"""
-    workers: int = 2
-    """Ray workers (CPUs) of a local cluster; with --address, tasks in flight"""
-    address: str | None = None
-    """join a running Ray cluster at HOST:PORT instead of starting one (docs/ray.md)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor local|ray, --workers N, --address HOST:PORT)"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
 
@@ -123,8 +120,6 @@ class SweepCommand:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
         if isinstance(self.threads, int) and self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
-        if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
-            raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
         if isinstance(self.shard, str):
             parse_shard(self.shard)
 
@@ -257,7 +252,7 @@ def main(cmd: SweepCommand) -> int:
             a, s = perturbation_of(d)
             print(f"{cell_line(d)}  theta {a:g} sigma {s:g}", flush=True)
 
-    with executor_for(cmd.executor, cmd.workers, cmd.address, cmd.threads) as ex:
+    with executor_for(cmd.execution, cmd.threads) as ex:
         done, complete = run_cells(
             cells,
             run_study_cell,
