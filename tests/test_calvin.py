@@ -226,3 +226,12 @@ def test_render_static_camera():
     img = e.render()
     e.close()
     assert img.shape == (32, 32, 3) and img.dtype == np.uint8 and img.std() > 0
+
+
+def test_compare_cli_names_a_missing_directory(capsys, tmp_path):
+    from ldmg.calvin.compare import main
+
+    missing = tmp_path / "missing"
+    assert main(["--data-dir", str(missing)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"python -m ldmg.calvin.compare: error: --data-dir: no such directory {missing}"]

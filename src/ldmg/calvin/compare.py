@@ -10,8 +10,8 @@ initial arm joints. Run ``python -m ldmg.calvin.compare --data-dir DIR``.
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ from ldmg.calvin.scene import (
     landmarks,
     load_scene,
 )
+from ldmg.harness.cli import CliError, parse_typed, run_command
 
 __all__ = ["DEFAULT_DATA_DIR", "compare", "format_rows", "measure"]
 
@@ -107,18 +108,28 @@ def format_rows(rows: list[tuple[str, np.ndarray, np.ndarray, float]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m ldmg.calvin.compare", description=__doc__)
-    parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR)
-    args = parser.parse_args(argv)
-    if not args.data_dir.exists():
-        print(
-            f"python -m ldmg.calvin.compare: error: no such directory {args.data_dir}",
-            file=sys.stderr,
-        )
-        return 2
-    print(format_rows(compare(args.data_dir)))
+@dataclass(frozen=True)
+class CompareCommand:
+    """Print the table of world positions: the primitives rebuild against CALVIN's files."""
+
+    data_dir: Path = DEFAULT_DATA_DIR
+    """a CALVIN install's data/ folder (or a copy of scene D's asset files)"""
+
+
+PROG = "python -m ldmg.calvin.compare"
+
+
+def _run(cmd: CompareCommand) -> int:
+    if not cmd.data_dir.exists():
+        raise CliError(f"--data-dir: no such directory {cmd.data_dir}")
+    print(format_rows(compare(cmd.data_dir)))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line; errors are one line on stderr and status 2."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return run_command(PROG, lambda: _run(parse_typed(CompareCommand, args, PROG)))
 
 
 if __name__ == "__main__":  # pragma: no cover
