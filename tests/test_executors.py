@@ -8,6 +8,7 @@ import socket
 import sys
 
 import pytest
+import torch
 
 from ldmg.harness.cells import Cell, run_cells
 from ldmg.harness.executors import RayExecutor, _is_loopback
@@ -80,7 +81,10 @@ def _listeners() -> dict[tuple[str, int], str]:
 
 
 def _without_wall_time(cells: list[dict]) -> list[dict]:
-    return [{k: v for k, v in c.items() if k != "wall_s"} for c in cells]
+    """The cells without what says when and where they ran (wall time, environment)."""
+    for c in cells:
+        assert c["environment"]["torch"] == torch.__version__  # recorded in the worker
+    return [{k: v for k, v in c.items() if k not in ("wall_s", "environment")} for c in cells]
 
 
 @needs_ray

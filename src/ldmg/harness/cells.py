@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ldmg.harness.executors import Executor, LocalExecutor
+from ldmg.harness.results import environment_info
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,21 @@ def finished(out: Path, cell: Cell, same: Callable[[dict, Cell], bool] | None = 
     return same is None or same(json.loads(path.read_text()), cell)
 
 
+class WithEnvironment:
+    """``run`` whose result also records, under "environment", where it ran
+    (:func:`ldmg.harness.results.environment_info` in the worker's process), unless the
+    result already has one. Picklable when ``run`` is."""
+
+    def __init__(self, run: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+        self.run = run
+
+    def __call__(self, spec: dict[str, Any]) -> dict[str, Any]:
+        result = self.run(spec)
+        if isinstance(result, dict) and "environment" not in result:
+            result = {**result, "environment": environment_info()}
+        return result
+
+
 def run_cells(
     cells: Sequence[Cell],
     run: Callable[[dict[str, Any]], dict[str, Any]],
@@ -82,7 +98,7 @@ def run_cells(
     mine = [] if assemble_only else list(cells)[i::n]
     todo = [c for c in mine if not finished(out, c, same)]
     executor = executor or LocalExecutor()
-    for cell, result in executor.map(run, todo, keys=[c.key for c in todo]):
+    for cell, result in executor.map(WithEnvironment(run), todo, keys=[c.key for c in todo]):
         _write_atomic(cell_path(out, cell.key), result)
         if on_done is not None:
             on_done(cell, result)

@@ -38,14 +38,29 @@ def method_label(method: str) -> str:
     return METHOD_LABELS.get(method, method)
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else ``platform.processor()``."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def environment_info() -> dict[str, Any]:
-    """Versions, machine and thread count, recorded in every results.json."""
+    """Versions, machine, CPU (model and the vector ISA torch's kernels use: float results,
+    and so chaotic rollouts, can differ between ISAs) and thread count, recorded in every
+    results.json and every cell file."""
     return {
         "ldmg": ldmg.__version__,
         "torch": torch.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),
         "processor": platform.processor(),
+        "cpu": cpu_model(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "torch_threads": torch.get_num_threads(),
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
