@@ -10,7 +10,9 @@ everything from ``SeedSequence([seed, s])``; shards are written and resumed by
 :func:`ldmg.harness.shards.run_shards`, then assembled into the store at ``--out``:
 ``data/robot_obs`` (T, 15), ``data/scene_obs`` (T, 6), ``data/action`` (T, 7),
 ``meta/episode_ends``, ``meta/label`` (index into ``attrs["outcomes"]``), ``meta/skill``
-(index into ``attrs["skills"]``), ``meta/success``, ``meta/start_scene`` (N, 6).
+(index into ``attrs["skills"]``), ``meta/success``, ``meta/start_scene`` (N, 6), ``meta/final_robot_obs`` (N, 15) and
+``meta/final_scene_obs`` (N, 6) (the observation after each demo's last action: its last
+frame, what the guidance sets and h_theta's targets use).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from ldmg.harness.shards import read_replay_store, run_shards, write_replay_stor
 
 __all__ = ["FORMAT_VERSION", "CollectConfig", "collect", "collect_shard", "main", "parse"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: meta/final_robot_obs, meta/final_scene_obs
 MAX_TRIES = 5
 
 
@@ -137,6 +139,8 @@ def collect_shard(
         "skill": np.array([SKILLS.index(d.skill) for d in kept], np.int64),
         "success": np.array([d.success for d in kept], bool),
         "start_scene": np.array([d.start_scene for d in kept]).reshape(-1, 6),
+        "final_robot_obs": np.array([d.final_robot_obs for d in kept]).reshape(-1, 15),
+        "final_scene_obs": np.array([d.final_scene_obs for d in kept]).reshape(-1, 6),
         "attempts": attempts,
         "cpu_seconds": np.array(time.process_time() - t0),
     }
@@ -226,7 +230,14 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         ends,
         meta={
             k: np.concatenate([p[k] for p in parts])
-            for k in ("label", "skill", "success", "start_scene")
+            for k in (
+                "label",
+                "skill",
+                "success",
+                "start_scene",
+                "final_robot_obs",
+                "final_scene_obs",
+            )
         },
         attrs={
             "params": params,

@@ -67,6 +67,10 @@ class Demo:
     outcome: str
     start_scene: np.ndarray
     start_joints: np.ndarray
+    final_robot_obs: np.ndarray | None = None
+    """the observation after the last action (15,) (the demo's last frame)"""
+    final_scene_obs: np.ndarray | None = None
+    """the scene state after the last action (6,)"""
 
     @property
     def length(self) -> int:
@@ -215,4 +219,6 @@ def run_skill(
         outcome=outcome,
         start_scene=start,
         start_joints=joints,
+        final_robot_obs=np.asarray(obs["robot_obs"]),
+        final_scene_obs=np.asarray(obs["scene_obs"]),
     )

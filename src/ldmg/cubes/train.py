@@ -3,8 +3,6 @@ normaliser on the training windows, and run the shared loop (:mod:`ldmg.training
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -13,15 +11,11 @@ from torch import nn
 
 from ldmg.cubes.data import load_split
 from ldmg.models.classifier import NoisyChunkClassifier
-from ldmg.models.policy import DiffusionPolicy
 from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
-from ldmg.training.data import Split, fixed_indices, obs_range, to_batch
+from ldmg.training.data import Split, obs_range
 from ldmg.training.loop import Task, Trainer
 from ldmg.training.metrics import metrics_by_noise
-
-# Seeds of the fixed validation draws (independent of the training seed, so runs with
-# different seeds are scored on the same windows and noise).
-VAL_SEED = 1234
+from ldmg.training.tasks import VAL_SEED, policy_task, torch_threads, val_batch
 
 
 def _split(cfg: Any, model_cfg: Any, obs_horizon: int, split: Split | None) -> Split:
@@ -40,36 +34,11 @@ def _split(cfg: Any, model_cfg: Any, obs_horizon: int, split: Split | None) -> S
     )
 
 
-def _val_batch(split: Split, count: int) -> dict[str, torch.Tensor]:
-    return to_batch(split.val.gather(fixed_indices(len(split.val), count, VAL_SEED)))
-
-
-def policy_task(cfg: TrainPolicyConfig, split: Split) -> Task:
-    torch.manual_seed(cfg.seed)
-    model = DiffusionPolicy(cfg.policy)
-    model.obs_normalizer.fit(obs_range(split.train))
-    val = _val_batch(split, cfg.val_windows)
-
-    def step_loss(m: nn.Module, batch: dict, gen: torch.Generator):
-        return m.compute_loss(batch, gen), {}
-
-    @torch.no_grad()
-    def evaluate(m: nn.Module) -> dict[str, float]:
-        gen = torch.Generator().manual_seed(VAL_SEED)
-        total, n = 0.0, len(val["action"])
-        for s in range(0, n, 1024):
-            part = {key: v[s : s + 1024] for key, v in val.items()}
-            total += float(m.compute_loss(part, gen)) * len(part["action"])
-        return {"val_loss": total / n, "score": -total / n}
-
-    return Task(model, cfg.policy, step_loss, evaluate, select="last")
-
-
 def classifier_task(cfg: TrainClassifierConfig, split: Split) -> Task:
     torch.manual_seed(cfg.seed)
     model = NoisyChunkClassifier(cfg.classifier)
     model.obs_normalizer.fit(obs_range(split.train))
-    val = _val_batch(split, cfg.val_windows)
+    val = val_batch(split, cfg.val_windows)
 
     def step_loss(m: nn.Module, batch: dict, gen: torch.Generator):
         loss, logits = m.compute_loss(batch, gen)
@@ -86,25 +55,15 @@ def classifier_task(cfg: TrainClassifierConfig, split: Split) -> Task:
     return Task(model, cfg.classifier, step_loss, evaluate, select="best")
 
 
-@contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def train_policy(cfg: TrainPolicyConfig, split: Split | None = None) -> dict[str, Any]:
     """Train the base policy; returns the run summary. ``split`` overrides ``cfg.data``."""
-    with _torch_threads(cfg.num_threads):
+    with torch_threads(cfg.num_threads):
         split = _split(cfg, cfg.policy, cfg.policy.obs_horizon, split)
         return Trainer(cfg, policy_task(cfg, split), split.train, split.info).run()
 
 
 def train_classifier(cfg: TrainClassifierConfig, split: Split | None = None) -> dict[str, Any]:
     """Train a classifier; returns the run summary. ``split`` overrides ``cfg.data``."""
-    with _torch_threads(cfg.num_threads):
+    with torch_threads(cfg.num_threads):
         split = _split(cfg, cfg.classifier, 2, split)
         return Trainer(cfg, classifier_task(cfg, split), split.train, split.info).run()
