@@ -13,7 +13,10 @@ __all__ = ["FAILED", "SUBCOMMANDS", "main", "parse"]
 FAILED = "<failed>"  # what parse returns after printing a user error (main returns 2)
 
 # name -> (module, help); each module has ``parse(argv, prog)`` and ``main(config)``
-SUBCOMMANDS = {"collect": ("ldmg.calvin.collect", "scripted play data into a zarr store")}
+SUBCOMMANDS = {
+    "collect": ("ldmg.calvin.collect", "scripted play data into a zarr store"),
+    "train": ("ldmg.calvin.train", "train the base policy or the dynamics model h_theta"),
+}
 
 
 def _usage(prog: str) -> str:

@@ -10,9 +10,9 @@ everything from ``SeedSequence([seed, s])``; shards are written and resumed by
 :func:`ldmg.harness.shards.run_shards`, then assembled into the store at ``--out``:
 ``data/robot_obs`` (T, 15), ``data/scene_obs`` (T, 6), ``data/action`` (T, 7),
 ``meta/episode_ends``, ``meta/label`` (index into ``attrs["outcomes"]``), ``meta/skill``
-(index into ``attrs["skills"]``), ``meta/success``, ``meta/start_scene`` (N, 6), ``meta/final_robot_obs`` (N, 15) and
-``meta/final_scene_obs`` (N, 6) (the observation after each demo's last action: its last
-frame, what the guidance sets and h_theta's targets use).
+(index into ``attrs["skills"]``), ``meta/success``, ``meta/start_scene`` (N, 6),
+``meta/final_robot_obs`` (N, 15) and ``meta/final_scene_obs`` (N, 6) (the observation
+after each demo's last action: its last frame, what h_theta's targets use).
 """
 
 from __future__ import annotations

@@ -37,13 +37,18 @@ def jsonable(v: Any) -> bool:
 
 
 def to_batch(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """obs and action as float32 tensors, label as int64 (other keys are dropped)."""
+    """obs and action as float32 tensors, label as int64; ``phi_t`` and ``target``
+    (a regression model's input latent and target) as float32 when present; other keys are
+    dropped."""
     out = {
         "obs": torch.as_tensor(np.asarray(arrays["obs"], np.float32)),
         "action": torch.as_tensor(np.asarray(arrays["action"], np.float32)),
     }
     if "label" in arrays:
         out["label"] = torch.as_tensor(np.asarray(arrays["label"], np.int64))
+    for key in ("phi_t", "target"):
+        if key in arrays:
+            out[key] = torch.as_tensor(np.asarray(arrays[key], np.float32))
     return out
 
 
