@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("ldmg.cubes.evaluation.cli_eval", "evaluate guidance rules on layouts"),
     "reproduce": ("ldmg.cubes.evaluation.cli_reproduce", "reproduce Table I and Fig. 2"),
     "conditions": ("ldmg.cubes.latent.cli_conditions", "build latent guidance conditions"),
-    "calvin": ("ldmg.calvin.cli", "CALVIN table D: collect scripted play data"),
+    "calvin": ("ldmg.calvin.cli", "CALVIN table D: collect, train, eval, reproduce"),
 }
 
 

@@ -1,5 +1,5 @@
-"""``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect`` for now; the
-base policy, the dynamics model and the evaluation come later)."""
+"""``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect``, ``train``,
+``eval``, ``reproduce``)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ FAILED = "<failed>"  # what parse returns after printing a user error (main retu
 SUBCOMMANDS = {
     "collect": ("ldmg.calvin.collect", "scripted play data into a zarr store"),
     "train": ("ldmg.calvin.train", "train the base policy or the dynamics model h_theta"),
+    "eval": ("ldmg.calvin.cli_eval", "evaluate guidance rules from the fixed start (Table II)"),
+    "reproduce": ("ldmg.calvin.cli_eval", "Table II and Fig. 3 with the shipped models"),
 }
 
 
