@@ -5,7 +5,11 @@ Submodules: :mod:`~ldmg.calvin.scene` (the two geometry sources: the project's r
 primitives and CALVIN's own files), :mod:`~ldmg.calvin.env` (the gymnasium env),
 :mod:`~ldmg.calvin.oracle` (CALVIN's task oracle), :mod:`~ldmg.calvin.skills` (scripted IK
 skills), :mod:`~ldmg.calvin.collect` (``ldmg calvin collect``), :mod:`~ldmg.calvin.compare`
-(the geometry comparison of the two sources). Importing this package registers
+(the geometry comparison of the two sources), :mod:`~ldmg.calvin.data` (training windows,
+the policy's observation and the scene-state phi), :mod:`~ldmg.calvin.train` (``ldmg calvin
+train policy|dynamics``), :mod:`~ldmg.calvin.evaluation` (the batch env, the guidance sets,
+the latent scorer, one cell) and :mod:`~ldmg.calvin.cli_eval` (``ldmg calvin
+eval|reproduce``: Table II, Fig. 3). Importing this package registers
 ``ldmg/CalvinTable-v0`` with gymnasium (pybullet is imported when the env is made).
 """
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ldmg.harness.cells import Cell, run_cells
+from ldmg.harness.cells import Cell, parse_shard, run_cells
 from ldmg.harness.cli import CliError, legacy_argv, parse_typed
 from ldmg.harness.results import environment_info, method_label, write_results
 from ldmg.harness.stats import wilson_interval
@@ -92,6 +92,9 @@ class EvalConfig:
     """guidance-sets JSON (None: the shipped one)"""
     threads: int = 1
     """torch CPU threads"""
+    shard: str = "0/1"
+    """run every N-th cell from the I-th (I/N): N processes sharing --out split the work;
+    a run that finds every cell done writes the table and the figure"""
     figure: bool = True
     """draw fig3.png"""
     progress: bool = True
@@ -128,6 +131,7 @@ class EvalConfig:
             raise ValueError(f"n_action_steps must be in [1, 16], got {self.n_action_steps}")
         if not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in [1, 256], got {self.threads}")
+        parse_shard(self.shard)
 
     def paths(self) -> dict[str, str]:
         from ldmg.calvin.evaluation import default_paths
@@ -302,7 +306,7 @@ def plot_fig3(out: Path, cells: list[dict], methods: tuple[str, ...], seed: int)
         for k in runs:
             o = int(outcomes[int(k[3:])])
             name = OUTCOMES[o] if o >= 0 else "none"
-            p = z[k]
+            p = z[k].astype(np.float32) / 1000.0  # stored in mm
             ax.plot(p[:, 0], p[:, 1], color=OUTCOME_COLORS[name], lw=0.8, alpha=0.7)
         for name, pos in marks.items():
             ax.plot(pos[0], pos[1], "k^", ms=6)
@@ -357,7 +361,9 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
             counts = ", ".join(f"{k} {v}" for k, v in result["counts"].items() if v)
             print(f"{cell.key}: {counts} ({result['wall_s']:.0f} s)", flush=True)
 
-    done, complete = run_cells(cells, run_cell_spec, out, same=_same, on_done=on_done)
+    done, complete = run_cells(
+        cells, run_cell_spec, out, shard=parse_shard(cfg.shard), same=_same, on_done=on_done
+    )
     summary = {
         "wall_s_this_call": round(time.perf_counter() - t0, 1),
         "cpu_s_this_call": round(time.process_time() - c0, 1),
@@ -377,7 +383,7 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     }
     config = json.loads(json.dumps(config, default=str))
     write_results(out / "results.json", config, done)
-    if done:
+    if complete:
         (out / "table.md").write_text(format_table_ii(done, cfg.methods))
         if cfg.figure:
             plot_fig3(out, done, cfg.methods, cfg.seeds[0])
@@ -398,6 +404,9 @@ def main(cfg: EvalConfig | ReproduceConfig) -> int:
         cfg = EvalConfig(out=cfg.out, threads=cfg.threads, progress=cfg.progress)
     res = run_eval(cfg)
     if not res["complete"]:
+        if cfg.shard != "0/1":  # another shard finishes the rest
+            print(json.dumps(res))
+            return 0
         raise CliError(f"{cfg.out}: only {res['cells']} cells finished")
     print((Path(cfg.out) / "table.md").read_text())
     print(json.dumps(res))

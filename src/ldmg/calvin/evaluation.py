@@ -302,7 +302,8 @@ def run_cell(
 def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     """One cell from a JSON-able spec: "method", "runs", "seed", "settings" (scale, rho,
     alpha, repeats, horizon, n_action_steps), "policy", "dynamics", "sets" (paths), "out"
-    (the study directory: the TCP paths go to OUT/paths/KEY.npz) and "key". Returns
+    (the study directory: the TCP paths go to OUT/paths/KEY.npz, one int16 (L, 3) array of
+    millimetres per run, and the outcomes) and "key". Returns
     ``CellResult.to_dict()`` plus "spec"."""
     import time
 
@@ -319,7 +320,7 @@ def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     tmp = out / f"{spec['key']}.tmp.npz"
     np.savez_compressed(
         tmp,
-        **{f"run{i:03d}": np.round(p, 4).astype(np.float32) for i, p in enumerate(paths)},
+        **{f"run{i:03d}": np.round(1000 * p).astype(np.int16) for i, p in enumerate(paths)},
         outcomes=cell.outcomes,
     )
     tmp.replace(out / f"{spec['key']}.npz")
