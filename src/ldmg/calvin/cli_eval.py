@@ -160,6 +160,8 @@ class ReproduceConfig:
     """the study directory"""
     threads: int = 1
     """torch CPU threads"""
+    shard: str = "0/1"
+    """run every N-th cell from the I-th (I/N; see eval's --shard)"""
     progress: bool = True
     """print a line per finished cell"""
 
@@ -401,7 +403,7 @@ def parse(argv: list[str], prog: str = "ldmg calvin eval") -> EvalConfig | Repro
 
 def main(cfg: EvalConfig | ReproduceConfig) -> int:
     if isinstance(cfg, ReproduceConfig):
-        cfg = EvalConfig(out=cfg.out, threads=cfg.threads, progress=cfg.progress)
+        cfg = EvalConfig(out=cfg.out, threads=cfg.threads, shard=cfg.shard, progress=cfg.progress)
     res = run_eval(cfg)
     if not res["complete"]:
         if cfg.shard != "0/1":  # another shard finishes the rest

@@ -1,0 +1,49 @@
+"""``ldmg calvin sets``: the guidance sets (phi of the last frames of scripted demos: 10
+door-open, 10 door-close, 10 switch-on, 10 button-on; see
+:func:`ldmg.calvin.evaluation.build_guidance_sets`) into a JSON file."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ldmg.harness.cli import parse_typed
+
+__all__ = ["SetsConfig", "main", "parse"]
+
+
+@dataclass(frozen=True)
+class SetsConfig:
+    """Build the CALVIN guidance sets from scripted demonstrations (deterministic per seed)."""
+
+    out: Path = Path("runs/calvin/guidance_sets.json")
+    """the JSON file to write"""
+    n: int = 10
+    """demonstrations per set"""
+    seed: int = 1000
+    """seed of the demos' starts and action noise"""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n <= 1000:
+            raise ValueError(f"n must be in [1, 1000], got {self.n}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+def parse(argv: list[str], prog: str = "ldmg calvin sets") -> SetsConfig:
+    return parse_typed(SetsConfig, argv, prog)
+
+
+def main(cfg: SetsConfig) -> int:
+    from ldmg.calvin.evaluation import build_guidance_sets
+
+    c0 = time.process_time()
+    data = build_guidance_sets(cfg.n, cfg.seed)
+    data["cpu_s"] = round(time.process_time() - c0, 2)
+    data["command"] = f"ldmg calvin sets --n {cfg.n} --seed {cfg.seed}"
+    Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(cfg.out).write_text(json.dumps(data, indent=1) + "\n")
+    print(f"{cfg.out}: {', '.join(f'{k} {len(v)}' for k, v in data['phi'].items())}")
+    return 0
