@@ -295,9 +295,14 @@ def plot_fig3(out: Path, cells: list[dict], methods: tuple[str, ...], seed: int)
     start = env.robot_obs()[:3]
     env.close()
     n = len(methods)
-    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.6), sharex=True, sharey=True)
-    axes = np.atleast_1d(axes)
-    for ax, m in zip(axes, methods, strict=True):
+    ncol = min(n, 3)
+    nrow = -(-n // ncol)
+    fig, axes = plt.subplots(
+        nrow, ncol, figsize=(3.4 * ncol, 3.3 * nrow + 0.5), sharex=True, sharey=True, squeeze=False
+    )
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    for ax, m in zip(axes.ravel(), methods, strict=False):
         f = Path(out) / "paths" / f"{m}_seed{seed}.npz"
         if not f.exists():
             ax.set_title(f"{method_label(m)} (missing)")
@@ -326,9 +331,11 @@ def plot_fig3(out: Path, cells: list[dict], methods: tuple[str, ...], seed: int)
             door = c["counts"].get("move_slider_left", 0) + c["counts"].get("move_slider_right", 0)
             rate = f"\ndoor {door}/{c['runs']}"
         ax.set_title(f"{method_label(m)}{rate}", fontsize=9)
-        ax.set_xlabel("x (m)")
         ax.set_aspect("equal")
-    axes[0].set_ylabel("y (m)")
+    for ax in axes[-1]:
+        ax.set_xlabel("x (m)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)")
     handles = [
         plt.Line2D([], [], color=OUTCOME_COLORS[o], label=o)
         for o in OUTCOMES
@@ -341,7 +348,7 @@ def plot_fig3(out: Path, cells: list[dict], methods: tuple[str, ...], seed: int)
         fontsize=7,
         frameon=False,
     )
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     path = Path(out) / "fig3.png"
     fig.savefig(path, dpi=120)
     plt.close(fig)
