@@ -20,7 +20,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -84,6 +84,10 @@ class EvalConfig:
     """control steps per episode"""
     n_action_steps: int | None = None
     """actions executed per chunk (None: the policy's)"""
+    source: Literal["primitives", "calvin"] = "primitives"
+    """geometry: the project's rebuild or CALVIN's files (--data-dir)"""
+    data_dir: str | None = None
+    """CALVIN's data directory (source calvin)"""
     policy: Path | None = None
     """policy checkpoint directory (None: the shipped one)"""
     dynamics: Path | None = None
@@ -132,6 +136,8 @@ class EvalConfig:
         if not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in [1, 256], got {self.threads}")
         parse_shard(self.shard)
+        if self.source == "calvin" and not self.data_dir:
+            raise ValueError("data_dir: source calvin needs CALVIN's data directory")
 
     def paths(self) -> dict[str, str]:
         from ldmg.calvin.evaluation import default_paths
@@ -148,7 +154,10 @@ class EvalConfig:
 
     def settings(self) -> dict[str, Any]:
         keys = ("scale", "rho", "alpha", "repeats", "horizon", "n_action_steps")
-        return {k: getattr(self, k) for k in keys}
+        out = {k: getattr(self, k) for k in keys}
+        if self.source != "primitives":  # the rebuild's cells keep their earlier specs
+            out.update(source=self.source, data_dir=self.data_dir)
+        return out
 
 
 @dataclass(frozen=True)

@@ -129,16 +129,18 @@ class CalvinBatchEnv:
         pass
 
 
-_POOL: list[Any] = []
+_POOLS: dict[tuple[str, str | None], list[Any]] = {}
 
 
 def env_pool(n: int, source: str = "primitives", data_dir: str | None = None) -> list[Any]:
-    """``n`` envs of this process's pool (created once, reused across cells)."""
+    """``n`` envs of this process's pool for a geometry source (created once, reused across
+    cells)."""
     from ldmg.calvin.env import CalvinTableEnv
 
-    while len(_POOL) < n:
-        _POOL.append(CalvinTableEnv(source=source, data_dir=data_dir))
-    return _POOL[:n]
+    pool = _POOLS.setdefault((source, data_dir), [])
+    while len(pool) < n:
+        pool.append(CalvinTableEnv(source=source, data_dir=data_dir))
+    return pool[:n]
 
 
 # --------------------------------------------------------------------------- guidance sets
@@ -260,14 +262,17 @@ def run_cell(
     repeats: int = 4,
     horizon: int = 80,
     n_action_steps: int | None = None,
+    source: str = "primitives",
+    data_dir: str | None = None,
     progress: bool = False,
 ) -> tuple[CellResult, list[np.ndarray]]:
     """``runs`` rollouts of ``method`` from the fixed start; returns the cell and the TCP
-    paths ((L_i, 3) per run)."""
+    paths ((L_i, 3) per run). ``source`` / ``data_dir``: the geometry (the project's
+    rebuild, or CALVIN's files from ``data_dir``)."""
     guidance = guidance_config(method, scale, rho, repeats)
     scorer = make_scorer(dynamics, sets, alpha) if guidance.guided else None
     n_exec = n_action_steps or policy.config.n_action_steps
-    envs = env_pool(runs)
+    envs = env_pool(runs, source, data_dir)
     ep = run_episodes(
         lambda n: CalvinBatchEnv(envs[:n], horizon),
         policy,
@@ -301,7 +306,8 @@ def run_cell(
 
 def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     """One cell from a JSON-able spec: "method", "runs", "seed", "settings" (scale, rho,
-    alpha, repeats, horizon, n_action_steps), "policy", "dynamics", "sets" (paths), "out"
+    alpha, repeats, horizon, n_action_steps and, when not the rebuild, source and data_dir),
+    "policy", "dynamics", "sets" (paths), "out"
     (the study directory: the TCP paths go to OUT/paths/KEY.npz, one int16 (L, 3) array of
     millimetres per run, and the outcomes) and "key". Returns
     ``CellResult.to_dict()`` plus "spec"."""
