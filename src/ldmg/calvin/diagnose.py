@@ -1,7 +1,8 @@
 """``python -m ldmg.calvin.diagnose [--alpha A] [--n N] [--seed S]``: the scorer's distances
 at the fixed start for N unguided chunks of the shipped policy (d+, each obstacle's eq. 4
 soft-min d_j, the share of chunks with d_j <= 0, where Gamma_j = 1 and LDMG's lambda_n = 0,
-and the mean norms of f and grad d_j), printed as JSON."""
+the mean cosine between f and each grad d_j (the direction away from obstacle j), and the
+mean norms of f and grad d_j), printed as JSON."""
 
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         make_scorer,
     )
     from ldmg.calvin.train import DYNAMICS_KIND
+    from ldmg.guidance import cosine
     from ldmg.models.io import load_checkpoint
     from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 
@@ -74,6 +76,11 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         "d_j_min": dict(zip(names, d.min(0).round(4).tolist(), strict=True)),
         "d_j_max": dict(zip(names, d.max(0).round(4).tolist(), strict=True)),
         "share_d_j_le_0": dict(zip(names, (d <= 0).mean(0).round(4).tolist(), strict=True)),
+        "cos_f_grad_d_j_mean": dict(
+            zip(
+                names, [float(cosine(s.f, s.dist_grad[:, j]).mean()) for j in range(2)], strict=True
+            )
+        ),
         "f_norm_mean": float(s.f.norm(dim=1).mean()),
         "dist_grad_norm_mean": dict(
             zip(names, s.dist_grad.norm(dim=2).mean(0).numpy().round(4).tolist(), strict=True)
