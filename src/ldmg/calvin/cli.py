@@ -1,5 +1,5 @@
-"""``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect`` for now; the
-base policy, the dynamics model and the evaluation come later)."""
+"""``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect``, ``train``,
+``sets``, ``eval``, ``reproduce``)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,13 @@ __all__ = ["FAILED", "SUBCOMMANDS", "main", "parse"]
 FAILED = "<failed>"  # what parse returns after printing a user error (main returns 2)
 
 # name -> (module, help); each module has ``parse(argv, prog)`` and ``main(config)``
-SUBCOMMANDS = {"collect": ("ldmg.calvin.collect", "scripted play data into a zarr store")}
+SUBCOMMANDS = {
+    "collect": ("ldmg.calvin.collect", "scripted play data into a zarr store"),
+    "train": ("ldmg.calvin.train", "train the base policy or the dynamics model h_theta"),
+    "sets": ("ldmg.calvin.sets", "the guidance sets (last frames of scripted demos)"),
+    "eval": ("ldmg.calvin.cli_eval", "evaluate guidance rules from the fixed start (Table II)"),
+    "reproduce": ("ldmg.calvin.cli_eval", "Table II and Fig. 3 with the shipped models"),
+}
 
 
 def _usage(prog: str) -> str:
