@@ -34,14 +34,16 @@ test: $(STAMP)
 
 lerobot-venv: $(LEROBOT_STAMP)
 
-$(LEROBOT_STAMP): pyproject.toml
+# Rebuilt when pyproject.toml or this file changes (pip then installs only what is missing).
+$(LEROBOT_STAMP): pyproject.toml Makefile
 	@echo "make test: building the LeRobot test environment in $(LEROBOT_VENV) (once: about 1.5 GB download, 5.2 GB disk, 11-21 min measured; skip with LDMG_SKIP_LEROBOT=1)"
 	@test -n "$(LEROBOT_PY)" || { echo "make test: no Python 3.12 found for the LeRobot tests: set LEROBOT_PY=/path/to/python3.12, or LDMG_SKIP_LEROBOT=1"; exit 1; }
 	test -x $(LEROBOT_VENV)/bin/python || $(LEROBOT_PY) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/pip install --quiet --upgrade pip
 	$(LEROBOT_VENV)/bin/pip install --quiet torch==2.13.0 torchvision==0.28.0
-	# ldmg's own dependencies and the lerobot extra; the tests import ldmg from src/.
-	$(LEROBOT_VENV)/bin/pip install --quiet '.[lerobot]' 'pytest>=8'
+	# ldmg's own dependencies, the lerobot extra and the bench extra (CubeTouch: the
+	# `ldmg eval --policy lerobot:DIR` tests and training); the tests import ldmg from src/.
+	$(LEROBOT_VENV)/bin/pip install --quiet '.[lerobot,bench]' 'pytest>=8'
 	$(LEROBOT_VENV)/bin/pip uninstall --quiet --yes ldmg
 	touch $@
 

@@ -396,3 +396,22 @@ def test_eval_help(capsys):
     out = capsys.readouterr().out
     for flag in ("--layout", "--n-action-steps", "--no-progress", "--oracle-clip", "--config"):
         assert flag in out
+
+
+def test_lerobot_policy_without_lerobot_is_one_line(tmp_path, capsys):
+    """``--policy lerobot:DIR`` where lerobot is not installed (this environment): one line,
+    status 2, nothing written; lerobot is imported only for such a spec."""
+    import importlib.util
+    import sys
+
+    from ldmg import cli
+
+    if importlib.util.find_spec("lerobot") is not None:
+        pytest.skip("lerobot is installed here (tests/test_lerobot.py covers the spec)")
+    out = tmp_path / "o"
+    argv = ["eval", "--layout", "cube_blockade", "--policy", f"lerobot:{tmp_path}"]
+    assert cli.main([*argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ldmg eval: error: --policy lerobot:"), err
+    assert "lerobot is not installed" in err and "ldmg[lerobot]" in err, err
+    assert not out.exists() and "lerobot" not in sys.modules

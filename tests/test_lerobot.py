@@ -319,3 +319,184 @@ def test_readme_steer_a_lerobot_policy_example_runs():
     )
     assert out.returncode == 0, out.stderr
     assert "steered closer to the target: True" in out.stdout
+
+
+# --- ldmg eval --policy lerobot:DIR (the CubeTouch evaluation adapter) --------------------
+
+CUBE_STATS = {
+    "observation.state": {"min": torch.full((2,), -1.0), "max": torch.full((2,), 1.0)},
+    "observation.environment_state": {"min": torch.full((8,), -1.0), "max": torch.full((8,), 1.0)},
+    # not the identity: the adapter's unnormalisation and its chained gradient matter
+    "action": {"min": torch.tensor([-0.9, -0.8]), "max": torch.tensor([0.95, 0.7])},
+}
+
+
+def tiny_cube_policy(path: Path | None = None, seed: int = 0):
+    """A random tiny DiffusionPolicy on CubeTouch's state observations (agent xy as
+    observation.state, the four cubes' xy as observation.environment_state), DDIM 10 of 100
+    steps, horizon 16 (the classifier's), 4 executed actions; saved to ``path`` when given."""
+    torch.manual_seed(seed)
+    cfg = DiffusionConfig(
+        input_features={
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(2,)),
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(8,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))},
+        n_obs_steps=2,
+        horizon=16,
+        n_action_steps=4,
+        down_dims=(16, 32),
+        kernel_size=3,
+        n_groups=4,
+        diffusion_step_embed_dim=16,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=10,
+        device="cpu",
+        push_to_hub=False,
+    )
+    policy = DiffusionPolicy(cfg).eval()
+    pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=CUBE_STATS)
+    if path is not None:
+        for obj in (policy, pre, post):
+            obj.save_pretrained(path)
+    return policy, pre, post
+
+
+def cube_obs(b: int, seed: int = 0) -> torch.Tensor:
+    """(B, 2, 10) observation histories in the env's [-1, 1] frame."""
+    return torch.rand(b, 2, 10, generator=torch.Generator().manual_seed(seed)) * 1.6 - 0.8
+
+
+def test_eval_adapter_at_s0_is_lerobots_own_select_action(tmp_path):
+    """Unguided through the adapter (s = 0, M = 1) = LeRobot's select_action from the same
+    prior noise: the actions the env would execute, bit for bit."""
+    from ldmg.cubes.evaluation.lerobot_policy import load_lerobot_policy
+
+    tiny_cube_policy(tmp_path)
+    adapter = load_lerobot_policy(f"lerobot:{tmp_path}")
+    policy, pre, post = adapter.policy, adapter.pre, adapter.post
+    b = 5
+    first = cube_obs(b)[:, :1].expand(b, 2, 10).contiguous()  # the runner's first history
+    sampler = GuidedDDIMSampler(guidance=GuidanceConfig(rule="ldmg", scale=0.0, repeats=1))
+    out = adapter.predict_action(
+        first, sampler=sampler, scorer=NeverCalled(), generator=torch.Generator().manual_seed(7)
+    )
+    assert out["action_pred"].shape == (b, 4, 2) and out["denoiser_calls"] == 10
+    noise = torch.randn(b, 16, 2, generator=torch.Generator().manual_seed(7))
+    policy.reset()
+    step = {
+        "observation.state": first[:, -1, :2],
+        "observation.environment_state": first[:, -1, 2:],
+    }
+    own = torch.stack(
+        [post(policy.select_action(pre(dict(step)), noise=noise)) for _ in range(4)], dim=1
+    )
+    assert torch.equal(out["action_pred"], own)
+    # and the eval's unguided default (M = 4 same-k repeats at s = 0) makes 40 UNet calls
+    none4 = GuidedDDIMSampler(guidance=GuidanceConfig(rule="none", repeats=4))
+    assert adapter.predict_action(first, sampler=none4)["denoiser_calls"] == 40
+
+
+def test_action_units_scorer_chains_the_gradient_through_the_unnormaliser():
+    """ActionUnitsScorer(classifier scorer in action units) on the normalised chunk = the
+    classifier scorer of classifier(obs, unnormalize(x), k) differentiated in x."""
+    from ldmg import ClassifierScorer
+    from ldmg.lerobot import ActionUnitsScorer
+
+    _, _, post = tiny_cube_policy()
+    unnorm = action_unnormalizer(post)
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(16 * 2 + 20 + 1, 32), torch.nn.Tanh())
+    head = torch.nn.Linear(32, 4)
+
+    def classifier(obs, x, k):
+        return head(net(torch.cat([obs.flatten(1), x.flatten(1), k[:, None].float()], 1)))
+
+    obs = cube_obs(3)
+    inner = ClassifierScorer(lambda x, k, cond: classifier(cond["obs"], x, k), 0, [1, 2, 3])
+    direct = ClassifierScorer(lambda x, k, cond: classifier(obs, unnorm(x), k), 0, [1, 2, 3])
+    x = torch.randn(3, 16, 2)
+    k = torch.full((3,), 40)
+    cond = LeRobotCond(torch.zeros(3, 20), 2, 2, unnorm)
+    got = ActionUnitsScorer(inner, {"obs": obs})(x, k, cond)
+    want = direct(x, k, cond)
+    for name in ("d_pos", "f", "dist", "dist_grad", "posterior"):
+        assert torch.allclose(getattr(got, name), getattr(want, name), atol=1e-6), name
+    # the unnormaliser is not the identity here: the chain rule changed f
+    plain = inner(unnorm(x), k, {"obs": obs})
+    assert not torch.allclose(got.f, plain.f, atol=1e-4)
+
+
+def test_eval_adapter_guided_moves_the_chunk_with_the_scorer(tmp_path):
+    """Guided through the adapter: the scorer sees each call's raw obs history and the chunk
+    in action units; the positive rule raises d+ of the executed chunk over unguided."""
+    from ldmg import LatentDynamicsScorer
+    from ldmg.cubes.evaluation.lerobot_policy import load_lerobot_policy
+
+    tiny_cube_policy(tmp_path)
+    adapter = load_lerobot_policy(f"lerobot:{tmp_path}")
+    obs = cube_obs(6, seed=2)
+    seen = []
+    target = torch.tensor([0.6, -0.5])
+
+    def last_action(z_t, x, k):  # the last executed action: entry 1 + 3 of the chunk
+        seen.append(z_t)
+        return x[:, 4]
+
+    scorer = LatentDynamicsScorer(
+        last_action, positives=target[None], obstacles=[torch.tensor([[-0.6, 0.5]])], sigma=16.0
+    )
+    ends = {}
+    for rule in ("none", "positive"):
+        sampler = GuidedDDIMSampler(guidance=GuidanceConfig(rule=rule, scale=1.0, repeats=2))
+        out = adapter.predict_action(
+            obs, sampler=sampler, scorer=scorer, generator=torch.Generator().manual_seed(3)
+        )
+        ends[rule] = (out["action_pred"][:, -1] - target).norm(dim=-1)
+        assert out["denoiser_calls"] == 20
+    assert seen and all(s["obs"] is obs for s in seen)  # the inner cond: the raw history
+    assert ends["positive"].mean() < ends["none"].mean() - 0.1, ends
+
+
+def test_ldmg_eval_runs_a_lerobot_checkpoint_end_to_end(tmp_path):
+    """``ldmg eval --policy lerobot:DIR``: a tiny cell per method with the shipped classifier
+    as scorer; results.json records the LeRobot checkpoint."""
+    import json
+
+    from ldmg.cli import main
+
+    ckpt = tmp_path / "pretrained_model"
+    tiny_cube_policy(ckpt)
+    out = tmp_path / "eval"
+    argv = ["eval", "--layout", "cube_blockade", "--methods", "none,ldmg", "--runs", "3"]
+    argv += ["--horizon", "10", "--policy", f"lerobot:{ckpt}", "--out", str(out)]
+    assert main([*argv, "--no-progress", "--threads", "1"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert [c["method"] for c in res["cells"]] == ["none", "ldmg"]
+    for c in res["cells"]:
+        assert c["runs"] == 3 and sum(c["counts"].values()) == 3
+    pol = res["config"]["checkpoints"]["policy"]
+    assert pol["kind"] == "lerobot" and pol["path"] == str(ckpt)
+    assert pol["config"]["type"] == "diffusion" and pol["config"]["n_action_steps"] == 4
+    assert res["config"]["n_action_steps"] == 4
+    assert (out / "table.md").read_text().count("LDMG") >= 1
+
+
+def test_ldmg_eval_lerobot_errors_are_one_line(tmp_path, capsys):
+    from ldmg.cli import main
+
+    (tmp_path / "config.json").write_text('{"type": "act"}')
+    tiny_cube_policy(tmp_path / "ok")
+    cases = [
+        ([f"lerobot:{tmp_path / 'missing'}"], "config.json"),
+        ([f"lerobot:{tmp_path}"], "DiffusionPolicy"),
+        ([f"lerobot:{tmp_path / 'ok'}", "--methods", "best_of_n"], "guidance rules only"),
+        ([f"lerobot:{tmp_path / 'ok'}", "--scorer", "oracle"], "--scorer classifier only"),
+    ]
+    for spec, word in cases:
+        argv = ["eval", "--layout", "cube_blockade", "--out", str(tmp_path / "o"), "--runs", "1"]
+        assert main([*argv, "--policy", *spec]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert err.startswith("ldmg eval: error: --policy lerobot:") and word in err, err
+    assert not (tmp_path / "o").exists()

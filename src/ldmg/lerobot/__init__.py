@@ -7,6 +7,20 @@ integration reuses the method side only (``ldmg.sampler``'s eq. 2, window, rule 
 and renoise).
 """
 
-from ldmg.lerobot.steer import LeRobotCond, Steering, action_unnormalizer, load_policy, steer
+from ldmg.lerobot.steer import (
+    ActionUnitsScorer,
+    LeRobotCond,
+    Steering,
+    action_unnormalizer,
+    load_policy,
+    steer,
+)
 
-__all__ = ["LeRobotCond", "Steering", "action_unnormalizer", "load_policy", "steer"]
+__all__ = [
+    "ActionUnitsScorer",
+    "LeRobotCond",
+    "Steering",
+    "action_unnormalizer",
+    "load_policy",
+    "steer",
+]

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ldmg.sampler import GuidanceConfig, guidance_direction, guided_eps, in_guidance_window, renoise
-from ldmg.scorers import Scorer
+from ldmg.scorers import Scorer, Scores
 
 Unnormalize = Callable[[Tensor], Tensor]
 
@@ -240,6 +240,40 @@ def steer(
     return Steering(policy, scorer, guidance, unnormalize=unnormalize, reset=reset)
 
 
+class ActionUnitsScorer:
+    """An ldmg scorer written for chunks in action units (e.g. a classifier trained on the
+    env's actions), run on LeRobot's normalised chunk while :func:`steer` is active.
+
+    Called as ``scorer(x, k, cond)`` with ``cond`` a :class:`LeRobotCond`: ``inner`` scores
+    ``cond.actions(x)`` with ``inner_cond`` as its own cond (e.g. ``{"obs": raw_obs}``), and
+    its gradients are chained back to the normalised x. The unnormalisation must be
+    elementwise (LeRobot's MIN_MAX, MEAN_STD and IDENTITY modes are): its Jacobian is then
+    the diagonal ``d unnormalize(x) / dx``, and ``f``, ``dist_grad`` are the inner ones times
+    it. ``d_pos``, ``dist`` and ``posterior`` are the inner scorer's.
+    """
+
+    def __init__(self, inner: Scorer, inner_cond: Any) -> None:
+        self.inner = inner
+        self.inner_cond = inner_cond
+
+    def __call__(self, x: Tensor, k: Tensor, cond: LeRobotCond) -> Scores:
+        with torch.enable_grad():
+            xn = x.detach().requires_grad_(True)
+            xu = cond.actions(xn)
+            (jac,) = torch.autograd.grad(xu.sum(), xn) if xu.requires_grad else (None,)
+        s = self.inner(xu.detach(), k, self.inner_cond)
+        if jac is None:  # no unnormalisation: the chunk already is in action units
+            return s
+        j = jac.detach().flatten(1).to(s.f.dtype)
+        return Scores(
+            d_pos=s.d_pos,
+            f=s.f * j,
+            dist=s.dist,
+            dist_grad=s.dist_grad * j[:, None],
+            posterior=s.posterior,
+        )
+
+
 def action_unnormalizer(postprocessor: Any) -> Unnormalize:
     """The action unnormalisation of a LeRobot postprocessor pipeline as a differentiable
     function of a normalised chunk (B, T, Da) (its ``UnnormalizerProcessorStep``)."""
@@ -263,12 +297,22 @@ def action_unnormalizer(postprocessor: Any) -> Unnormalize:
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[Any, Any, Any]:
     """A LeRobot ``DiffusionPolicy`` checkpoint directory -> (policy, preprocessor,
     postprocessor), in eval mode on ``device``."""
+    import json
+
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
     path = Path(path)
     if not (path / "config.json").is_file():
         raise ValueError(f"path must be a LeRobot checkpoint directory with config.json: {path}")
+    try:
+        kind = json.loads((path / "config.json").read_text()).get("type")
+    except (ValueError, AttributeError) as err:
+        raise ValueError(f"path's config.json is not a LeRobot policy config: {err}") from None
+    if kind != "diffusion":
+        raise ValueError(
+            f"path must hold a LeRobot DiffusionPolicy (type 'diffusion'), got {kind!r}"
+        )
     policy = DiffusionPolicy.from_pretrained(str(path))
     policy.to(device).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))

@@ -14,8 +14,15 @@ import numpy as np
 import torch
 import tyro
 
+from ldmg.cubes.evaluation.lerobot_policy import is_lerobot_spec, resolved_spec
 from ldmg.cubes.evaluation.models import load_models
-from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell, run_cell_spec
+from ldmg.cubes.evaluation.rollout import (
+    METHODS,
+    STRATEGY_METHODS,
+    EvalSettings,
+    run_cell,
+    run_cell_spec,
+)
 from ldmg.cubes.latent.eval import ScorerOptions, build_scorer_factory
 from ldmg.cubes.layouts import Layout, get_layout
 from ldmg.cubes.oracle import OracleConfig, OracleScorerFactory
@@ -81,7 +88,8 @@ class EvalCommand:
     """episodes per cell"""
     seed: int = 0
     policy: Path | None = None
-    """policy checkpoint directory (default: the bundled one)"""
+    """policy checkpoint directory (default: the bundled one), or lerobot:DIR for a LeRobot
+    DiffusionPolicy checkpoint (needs the lerobot extra)"""
     classifier: Path | None = None
     """classifier checkpoint directory (default: the bundled one)"""
     protocol: Literal["dynaguide", "ldmg"] = "ldmg"
@@ -180,6 +188,29 @@ def run_eval(
     return cells, diag
 
 
+def _policy_spec(policy: Path | None) -> str | None:
+    """A cell spec's "policy": the checkpoint directory made absolute (``lerobot:DIR``'s DIR
+    for a LeRobot checkpoint), None for the shipped one."""
+    if policy is None:
+        return None
+    if is_lerobot_spec(policy):
+        return resolved_spec(policy)
+    return str(policy.resolve())
+
+
+def _check_lerobot(cmd: EvalCommand, methods: list[str]) -> None:
+    """``--policy lerobot:DIR`` runs the guidance rules with the classifier scorer."""
+    strategies = [m for m in methods if m in STRATEGY_METHODS]
+    if strategies:
+        raise CliError(
+            f"--policy lerobot:DIR: runs the guidance rules only, not {', '.join(strategies)}"
+        )
+    if cmd.scorer.scorer != "classifier":
+        raise CliError("--policy lerobot:DIR: runs with --scorer classifier only")
+    if cmd.diagnostics:
+        raise CliError("--policy lerobot:DIR: --diagnostics are not recorded")
+
+
 def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[dict]:
     """Every (layout, method) cell as a Ray task (:func:`run_cell_spec`); finished cells are
     kept in OUT/cells/, so a killed run resumes. Same results as the local executor."""
@@ -195,7 +226,7 @@ def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[
                 "runs": cmd.runs,
                 "seed": cmd.seed,
                 "settings": settings,
-                "policy": None if cmd.policy is None else str(cmd.policy.resolve()),
+                "policy": _policy_spec(cmd.policy),
                 "classifier": None if cmd.classifier is None else str(cmd.classifier.resolve()),
             },
         )
@@ -225,7 +256,11 @@ def main(cmd: EvalCommand) -> int:
     if len(set(names)) != len(names):
         raise CliError(f"--layout: two layouts share a name {names}; give each file its own name")
     settings = cmd.settings
+    if is_lerobot_spec(cmd.policy):
+        _check_lerobot(cmd, methods)
     policy, classifier, ckpts = load_models(cmd.policy, cmd.classifier)
+    if is_lerobot_spec(cmd.policy):
+        policy.check_classifier(classifier)
     factory = build_scorer_factory(cmd.scorer)  # None for --scorer classifier and oracle
     if cmd.scorer.scorer == "oracle":
         oracle = cmd.oracle.config(cmd.scorer.variant, settings.n_action_steps)

@@ -251,7 +251,16 @@ def _load_once(path: str | Path, load: Callable[[Path], Any]) -> Any:
 def spec_models(spec: dict[str, Any]) -> tuple[Any, Any]:
     """The policy and classifier a cell spec names (its "policy" / "classifier" checkpoint
     directories, default: the shipped ones), each loaded once per process."""
-    policy = _load_once(spec.get("policy") or default_policy_path(), load_policy)
+    name = spec.get("policy") or default_policy_path()
+    if str(name).startswith("lerobot:"):  # a LeRobot checkpoint (``--policy lerobot:DIR``)
+        from ldmg.cubes.evaluation.models import load_any_policy
+
+        key = str(name)
+        if key not in _LOADED:
+            _LOADED[key] = load_any_policy(key)
+        policy = _LOADED[key]
+    else:
+        policy = _load_once(name, load_policy)
     classifier = _load_once(spec.get("classifier") or default_classifier_path(), load_classifier)
     return policy, classifier
 
