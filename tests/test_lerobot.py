@@ -500,3 +500,50 @@ def test_ldmg_eval_lerobot_errors_are_one_line(tmp_path, capsys):
         assert err.count("\n") == 1, err
         assert err.startswith("ldmg eval: error: --policy lerobot:") and word in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_lerobot_train_writes_a_checkpoint_ldmg_eval_loads(tmp_path):
+    """``python -m ldmg.cubes.lerobot_train`` on a tiny synthetic store: a few steps, then
+    the saved pretrained_model loads as ``lerobot:DIR`` and acts; the batches follow
+    LeRobot's alignment (chunk t-1 ... t+14, pads marked)."""
+    import json
+
+    import numpy as np
+
+    from ldmg.cubes import lerobot_train
+    from ldmg.cubes.data import CubeDataset, CubeWindows, write_store
+    from ldmg.cubes.evaluation.lerobot_policy import load_lerobot_policy
+
+    rng = np.random.default_rng(0)
+    lengths = [30, 25, 40, 35]
+    n = sum(lengths)
+    data = {
+        "agent_pos": rng.uniform(50, 460, (n, 2)),
+        "agent_vel": rng.normal(size=(n, 2)),
+        "cube_pos": rng.uniform(50, 460, (n, 4, 2)),
+        "cube_angle": np.zeros((n, 4)),
+        "action": rng.uniform(-0.8, 0.8, (n, 2)),
+    }
+    store = tmp_path / "tiny.zarr"
+    write_store(store, data, np.cumsum(lengths), np.arange(4), np.arange(4))
+    w = CubeWindows(CubeDataset(store), obs_horizon=2, action_horizon=16, action_offset=-1)
+    b = lerobot_train.lerobot_batch(w, np.array([0, 29]))  # the first and last step of ep 0
+    assert b["observation.state"].shape == (2, 2, 2)
+    assert b["observation.environment_state"].shape == (2, 2, 8)
+    assert b["action_is_pad"][0].tolist() == [True] + [False] * 15
+    assert b["action_is_pad"][1].tolist() == [False, False] + [True] * 14
+    assert torch.equal(b["action"][1, 1], torch.from_numpy(data["action"][29]).float())
+    out = tmp_path / "run"
+    argv = ["--data", str(store), "--out", str(out), "--steps", "3", "--batch-size", "8"]
+    argv += ["--log-every", "1", "--checkpoint-every", "2", "--val-fraction", "0.25"]
+    assert lerobot_train.main(argv) == 0
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["steps"] == 3 and summary["stopped_by"] == "steps"
+    assert len((out / "train_log.jsonl").read_text().splitlines()) == 3
+    adapter = load_lerobot_policy(f"lerobot:{out / 'pretrained_model'}")
+    assert adapter.checkpoint["extra"]["step"] == 3
+    cfg = adapter.policy.config
+    assert (cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps) == (16, 2, 14)
+    assert (cfg.noise_scheduler_type, cfg.num_inference_steps) == ("DDIM", 10)
+    act = adapter.predict_action(cube_obs(2), generator=torch.Generator().manual_seed(0))
+    assert act["action_pred"].shape == (2, 14, 2)
