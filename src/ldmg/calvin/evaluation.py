@@ -287,18 +287,15 @@ def run_cell(
         progress=progress,
         desc=f"calvin/{method}/seed{seed}",
     )
-    cell = CellResult(
+    cell = CellResult.from_episodes(
+        ep,
         layout=LAYOUT,
         method=method,
-        runs=runs,
         seed=seed,
-        outcomes=ep.outcomes,
-        steps=ep.steps,
-        out_of_bounds=ep.out_of_bounds,
-        wall_s=ep.wall_s,
         outcome_names=TASKS,
         target=TARGET,
         avoid=AVOID,
+        keep=False,
         extra={"plans": ep.plans, "denoiser_calls_per_plan": ep.denoiser_calls / max(1, ep.plans)},
     )
     return cell, ep.trajectories or []

@@ -114,6 +114,43 @@ class CellResult:
     diagnostics: dict[str, np.ndarray] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def from_episodes(
+        cls,
+        ep: Any,
+        *,
+        layout: str,
+        method: str,
+        seed: int,
+        outcome_names: tuple[str, ...],
+        target: str = "",
+        avoid: Sequence[str] = (),
+        keep: bool = True,
+        extra: dict[str, Any] | None = None,
+    ) -> CellResult:
+        """The cell of what :func:`ldmg.harness.runner.run_episodes` measured (``ep``).
+
+        keep: also keep its trajectories and diagnostics. extra: default ``plans`` and
+        ``denoiser_calls_per_plan``."""
+        if extra is None:
+            extra = {"plans": ep.plans, "denoiser_calls_per_plan": ep.denoiser_calls / ep.plans}
+        return cls(
+            layout=layout,
+            method=method,
+            runs=len(ep.outcomes),
+            seed=seed,
+            outcomes=ep.outcomes,
+            steps=ep.steps,
+            out_of_bounds=ep.out_of_bounds,
+            wall_s=ep.wall_s,
+            outcome_names=tuple(outcome_names),
+            target=target,
+            avoid=tuple(avoid),
+            trajectories=ep.trajectories if keep else None,
+            diagnostics=ep.diagnostics if keep else None,
+            extra=extra,
+        )
+
     @property
     def counts(self) -> dict[str, int]:
         c = {name: int((self.outcomes == i).sum()) for i, name in enumerate(self.outcome_names)}

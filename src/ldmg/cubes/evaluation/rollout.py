@@ -219,21 +219,14 @@ def run_cell(
         progress=progress,
         desc=f"{layout.name}/{method}",
     )
-    return CellResult(
+    return CellResult.from_episodes(
+        ep,
         layout=layout.name,
         method=method,
-        runs=runs,
         seed=seed,
-        outcomes=ep.outcomes,
-        steps=ep.steps,
-        out_of_bounds=ep.out_of_bounds,
-        wall_s=ep.wall_s,
         outcome_names=CUBE_NAMES,
         target=layout.target,
-        avoid=tuple(layout.avoid),
-        trajectories=ep.trajectories,
-        diagnostics=ep.diagnostics,
-        extra={"plans": ep.plans, "denoiser_calls_per_plan": ep.denoiser_calls / ep.plans},
+        avoid=layout.avoid,
     )
 
 

@@ -362,18 +362,15 @@ def measure_cell(
         batch=settings.batch,
         progress=False,
     )
-    res = CellResult(
+    res = CellResult.from_episodes(
+        ep,
         layout=layout.name,
         method=method,
-        runs=runs,
         seed=seed,
-        outcomes=ep.outcomes,
-        steps=ep.steps,
-        out_of_bounds=ep.out_of_bounds,
-        wall_s=ep.wall_s,
         outcome_names=CUBE_NAMES,
         target=layout.target,
-        avoid=tuple(layout.avoid),
+        avoid=layout.avoid,
+        keep=False,
         extra={"plans": ep.plans},
     )
     return res, {m: summarize_record(probe.record[m]) for m in models}
