@@ -369,8 +369,8 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     from ldmg.calvin.evaluation import run_cell_spec
 
     out = Path(cfg.out)
+    cells = cells_of(cfg)  # checks the checkpoints before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    cells = cells_of(cfg)
     t0, c0 = time.perf_counter(), time.process_time()
     load0 = os.getloadavg()
 
