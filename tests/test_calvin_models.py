@@ -218,3 +218,16 @@ def test_cli_bad_input_is_one_line(capsys, argv, expect):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error:" in err[0] and expect in err[0], err
+
+
+def test_a_cell_made_in_another_checkout_with_the_shipped_models_is_finished():
+    from ldmg.calvin import cli_eval
+    from ldmg.harness.cells import Cell
+
+    spec = {"key": "none_seed0", "method": "none", "runs": 50, "seed": 0, "settings": {}}
+    here = {k: f"/here/src/ldmg/assets/checkpoints/calvin/{k}" for k in ("policy", "dynamics")}
+    there = {k: f"/elsewhere/wt/src/ldmg/assets/checkpoints/calvin/{k}" for k in here}
+    cell = Cell("none_seed0", {**spec, **here, "out": "a", "threads": 1})
+    assert cli_eval._same({"spec": {**spec, **there, "out": "b", "threads": 2}}, cell)
+    own = {"policy": "/runs/mine/policy", "dynamics": here["dynamics"]}
+    assert not cli_eval._same({"spec": {**spec, **own}}, cell)

@@ -195,12 +195,26 @@ def cells_of(cfg: EvalConfig) -> list[Cell]:
     return cells
 
 
+_SHIPPED = "/src/ldmg/assets/checkpoints/"
+
+
+def _model_id(path: str) -> str:
+    """A model path as a cell's identity: the shipped checkpoints by their place in the
+    package (the same files in any checkout; their sha256 is checked on load), others as
+    given."""
+    _, sep, tail = str(path).replace("\\", "/").rpartition(_SHIPPED)
+    return f"<shipped>/{tail}" if sep else str(path)
+
+
 def _same(existing: dict, cell: Cell) -> bool:
     spec = dict(existing.get("spec", {}))
     want = dict(cell.spec)
     for d in (spec, want):  # where it ran and with how many threads do not change the cell
         d.pop("out", None)
         d.pop("threads", None)
+        for k in ("policy", "dynamics", "sets"):
+            if k in d:
+                d[k] = _model_id(d[k])
     return spec == want
 
 

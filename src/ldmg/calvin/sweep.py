@@ -58,36 +58,29 @@ def run_sweep(cfg: SweepConfig) -> dict[str, list[dict]]:
     from ldmg.calvin.cli_eval import EvalConfig, run_eval
 
     settings: dict[str, list[dict]] = {}
+
+    def cells_at(sub: str, **overrides: float) -> list[dict]:
+        out = Path(cfg.out) / sub
+        run_eval(
+            EvalConfig(
+                methods=cfg.methods,
+                runs=cfg.runs,
+                seeds=(cfg.seed,),
+                out=out,
+                figure=False,
+                **overrides,
+            )
+        )
+        return _cells(out, cfg.seed)
+
     for s in cfg.scales:
         name = f"s={s:g}, alpha=1"
         if s == 1.0:
             settings[name] = _cells(cfg.baseline, cfg.seed)
-            continue
-        out = Path(cfg.out) / f"scale_{s:g}"
-        run_eval(
-            EvalConfig(
-                methods=cfg.methods,
-                runs=cfg.runs,
-                seeds=(cfg.seed,),
-                out=out,
-                scale=s,
-                figure=False,
-            )
-        )
-        settings[name] = _cells(out, cfg.seed)
+        else:
+            settings[name] = cells_at(f"scale_{s:g}", scale=s)
     for a in cfg.alphas:
-        out = Path(cfg.out) / f"alpha_{a:g}"
-        run_eval(
-            EvalConfig(
-                methods=cfg.methods,
-                runs=cfg.runs,
-                seeds=(cfg.seed,),
-                out=out,
-                alpha=a,
-                figure=False,
-            )
-        )
-        settings[f"s=1, alpha={a:g}"] = _cells(out, cfg.seed)
+        settings[f"s=1, alpha={a:g}"] = cells_at(f"alpha_{a:g}", alpha=a)
     return settings
 
 
