@@ -2,7 +2,7 @@
 episodes (shipped policy and classifier), on both CubeTouch backends.
 
 These short cells give the same episodes on torch's AVX2, AVX512 and DEFAULT CPU kernels
-(CI has run them on AVX2 and AVX512 machines); a 200-run cell can differ by a few runs
+(measured on an AVX512 Xeon and an AVX2 EPYC, the latter also forced to DEFAULT); a 200-run cell can differ by a few runs
 between kernel paths (README, "Same seed, same counts, on the same kernels")."""
 
 from __future__ import annotations
