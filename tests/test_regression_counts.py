@@ -2,8 +2,9 @@
 episodes (shipped policy and classifier), on both CubeTouch backends.
 
 These short cells give the same episodes on torch's AVX2, AVX512 and DEFAULT CPU kernels
-(measured on an AVX512 Xeon and an AVX2 EPYC, the latter also forced to DEFAULT); a 200-run cell can differ by a few runs
-between kernel paths (README, "Same seed, same counts, on the same kernels")."""
+(measured on an AVX512 Xeon and on an AVX2 EPYC, the latter also forced to DEFAULT); a
+200-run cell can differ by a few runs between kernel paths (README, "Same seed, same
+counts, on the same kernels")."""
 
 from __future__ import annotations
 
