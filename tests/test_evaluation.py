@@ -415,3 +415,41 @@ def test_lerobot_policy_without_lerobot_is_one_line(tmp_path, capsys):
     assert err.count("\n") == 1 and err.startswith("ldmg eval: error: --policy lerobot:"), err
     assert "lerobot is not installed" in err and "ldmg[lerobot]" in err, err
     assert not out.exists() and "lerobot" not in sys.modules
+
+
+@pytest.mark.slow
+def test_reproduce_reports_the_unguided_row_under_plain_ddim_too(tmp_path, monkeypatch):
+    """``ldmg reproduce`` runs the unguided policy a second time with M = 1 (plain DDIM),
+    writes those cells to unguided_plain_ddim.json, and puts both rows in table1.md; the
+    plain-DDIM cells are the ones ``run_cell`` gives with substeps = 1."""
+    from ldmg import cli
+    from ldmg.cubes.evaluation import cli_reproduce
+    from ldmg.models.io import (
+        default_classifier_path,
+        default_policy_path,
+        load_classifier,
+        load_policy,
+    )
+
+    short = {"horizon": 12}
+    real = cli_reproduce.EvalSettings
+    monkeypatch.setattr(cli_reproduce, "EvalSettings", lambda **kw: real(**{**short, **kw}))
+    argv = ["reproduce", "--runs", "3", "--seed", "5", "--no-figures", "--no-progress"]
+    assert cli.main([*argv, "--threads", "1", "--out", str(tmp_path)]) == 0
+    ddim = json.loads((tmp_path / "unguided_plain_ddim.json").read_text())
+    assert [c["layout"] for c in ddim["cells"]] == ["cube_blockade", "diagonal"]
+    assert {c["method"] for c in ddim["cells"]} == {"none"}
+    assert ddim["config"]["settings"]["substeps"] == 1
+    main = json.loads((tmp_path / "results.json").read_text())
+    assert len(main["cells"]) == 8 and main["config"]["settings"]["substeps"] == 4
+    table = (tmp_path / "table1.md").read_text()
+    assert cli_reproduce.PLAIN_DDIM_LABEL in table
+    policy, clf = load_policy(default_policy_path()), load_classifier(default_classifier_path())
+    direct = run_cell(policy, clf, "diagonal", "none", 3, 5, real(horizon=12, substeps=1))
+    assert ddim["cells"][1]["counts"] == direct.to_dict()["counts"]
+    assert ddim["cells"][1]["mean_steps"] == direct.to_dict()["mean_steps"]
+    # --no-plain-ddim-row leaves it out.
+    out2 = tmp_path / "no_row"
+    assert cli.main([*argv, "--threads", "1", "--no-plain-ddim-row", "--out", str(out2)]) == 0
+    assert not (out2 / "unguided_plain_ddim.json").exists()
+    assert cli_reproduce.PLAIN_DDIM_LABEL not in (out2 / "table1.md").read_text()

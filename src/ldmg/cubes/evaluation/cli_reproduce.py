@@ -86,6 +86,9 @@ class ReproduceCommand:
     """vary one factor at a time over every method (see the README)"""
     figures: bool = True
     """draw the figures (Table I run)"""
+    plain_ddim_row: bool = True
+    """Table I run: also run the unguided policy under plain DDIM (M = 1), the row beside
+    the control loop's (OUT/unguided_plain_ddim.json)"""
     assemble_only: bool = False
     """with --ablation: only assemble the finished cells into the table"""
     shard: Annotated[str, tyro.conf.arg(metavar="I/N")] = "0/1"
@@ -162,6 +165,27 @@ def comparison_text(cells: list[dict], layouts: tuple[str, ...] = LAYOUTS) -> st
     return "\n".join(out)
 
 
+PLAIN_DDIM_LABEL = "No guidance, plain DDIM (M = 1)"
+
+
+def _plain_ddim_section(cells: list[dict], ddim_cells: list[dict]) -> list[str]:
+    """table1.md's lines comparing the unguided row under the control loop (M same-k
+    repeats) with the same policy under plain DDIM; none without plain-DDIM cells."""
+    if not ddim_cells:
+        return []
+    loop = [c for c in cells if c["method"] == "none"]
+    relabelled = [{**c, "method": PLAIN_DDIM_LABEL} for c in ddim_cells]
+    both = loop + relabelled
+    methods = ["none", PLAIN_DDIM_LABEL]
+    return [
+        "The unguided row both ways: under the control loop above and under plain DDIM "
+        "(the same policy, seed and start states; `OUT/unguided_plain_ddim.json`):",
+        "",
+        format_table(both, LAYOUTS, methods, with_ci=True),
+        "",
+    ]
+
+
 def _settings_line(s: EvalSettings) -> str:
     return (
         f"s = {s.scale}, rho = {s.rho}, M = {s.substeps} ({s.repeat}), negatives = "
@@ -218,9 +242,16 @@ def reproduce_main(args: ReproduceCommand) -> int:
         for lay in LAYOUTS
         for m in PAPER_METHODS
     ]
+    plain = dataclasses.replace(settings, substeps=1)
+    ddim_todo = [
+        Cell(f"{c.spec['layout']}__none__plain_ddim", {**c.spec, "settings": plain.to_dict()})
+        for c in todo
+        if c.spec["method"] == "none" and args.plain_ddim_row
+    ]
+    todo_all = todo + ddim_todo
     done: dict[str, CellResult] = {}
     with args.execution.open(max(1, args.threads)) as ex:
-        for cell, r in ex.map(table_cell, todo, keys=[c.key for c in todo]):
+        for cell, r in ex.map(table_cell, todo_all, keys=[c.key for c in todo_all]):
             done[cell.key] = r
             print(
                 f"{r.layout:>14s} {r.method:>9s}: Blue {100 * r.to_dict()['rates']['blue']:.0f}% "
@@ -246,6 +277,13 @@ def reproduce_main(args: ReproduceCommand) -> int:
     }
     out: Path = args.out
     write_results(out / "results.json", config, cells)
+    ddim_cells = [done[c.key].to_dict() for c in ddim_todo]
+    if ddim_cells:
+        write_results(
+            out / "unguided_plain_ddim.json",
+            {**config, "methods": ["none"], "settings": plain.to_dict()},
+            ddim_cells,
+        )
     diag = {
         f"{r.layout}/{r.method}/{k}": v
         for r in results
@@ -289,6 +327,7 @@ def reproduce_main(args: ReproduceCommand) -> int:
         "",
         format_table(cells, LAYOUTS, PAPER_METHODS, with_ci=True, touching=True),
         "",
+        *_plain_ddim_section(cells, ddim_cells),
         "## The paper's Table I (50 runs per cell)",
         "",
         _paper_table(),
