@@ -43,8 +43,21 @@ def test_loop_command_writes_every_loop_and_the_untouched_episodes(tmp_path, mon
             assert row["norm_ratio"] > 0 and row["rms_to_demo"] >= 0
     for r in rec["rollouts"].values():
         assert r["untouched"] == len(r["episodes"]) <= 3
+        assert r["counts"]["none"] == r["untouched"] and sum(r["counts"].values()) == 3
+        assert r["touching_paths"]["paths"] == 3 - r["untouched"]
         for e in r["episodes"]:
             assert 0 <= e["to_nearest_wall"] <= 256 and e["to_nearest_cube"] >= 0
+    assert rec["demo_paths"]["paths"] == 40
+
+
+def test_path_stats_of_known_paths():
+    line = np.stack([np.arange(11.0) * 3, np.zeros(11)], axis=1)  # 10 steps of 3 px, straight
+    there_and_back = np.concatenate([line, line[::-1][1:]])  # 20 steps, ends where it began
+    st = loop.path_stats([line, there_and_back])
+    assert st["paths"] == 2 and st["mean_steps"] == 15.0
+    assert st["median_px_per_step"] == 3.0
+    assert st["median_straightness"] == 0.5  # median of 1.0 and 0.0
+    assert loop.path_stats([]) == {"paths": 0}
 
 
 def test_missing_data_is_one_line(tmp_path, capsys):

@@ -17,7 +17,11 @@ With ``--rollouts N`` it also runs N unguided episodes on ``random`` layouts (``
 runner and start states, seed ``--rollout-seed``) under plain DDIM and same-k M = 4 and
 describes the episodes that touch nothing within the horizon: where the agent ends (its
 distance to the nearest cube centre and to the nearest wall, px) and how far it moved over
-its last 100 steps.
+its last 100 steps; and the ones that touch: their length, speed (px per step) and
+straightness, beside the demonstrations' (:func:`path_stats`). Each loop's counts, shares
+among touching runs and mean episode length are those of ``ldmg eval --layout random
+--methods none --seed SEED`` (with ``--substeps 1`` for plain DDIM): the same runner,
+settings and start states.
 """
 
 from __future__ import annotations
@@ -113,8 +117,11 @@ def run(a: LoopCommand) -> int:
         out["groups"][gname] = {"demo_action_norm": round(demo_norm, 4), "loops": rows}
     if a.rollouts:
         out["rollouts"] = stuck_episodes(policy, a.rollouts, a.rollout_seed, a.rollout_horizon)
+        out["demo_paths"] = demo_path_stats(a.data)
+        print(f"demonstrations: {out['demo_paths']}")
         for lname, r in out["rollouts"].items():
             print(f"{lname}: {r['untouched']} of {a.rollouts} touch nothing; {r['summary']}")
+            print(f"  touching episodes: {r['touching_paths']}; mean steps {r['mean_steps']}")
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     lines = [
         "| windows | loop | action norm / demos' | RMS to the demo's actions |",
@@ -175,6 +182,11 @@ def stuck_episodes(policy, runs: int, seed: int, horizon: int = 400) -> dict:
                     ),
                 }
             )
+        touched = [
+            np.asarray(t, np.float64)
+            for t, o in zip(res.trajectories, res.outcomes, strict=True)
+            if o >= 0
+        ]
         summary = "none"
         if rows:
             med = {
@@ -186,8 +198,48 @@ def stuck_episodes(policy, runs: int, seed: int, horizon: int = 400) -> dict:
                 f"{med['to_nearest_wall']:.0f} px from the nearest wall, moved "
                 f"{med['moved_last_100']:.0f} px over the last 100 steps"
             )
-        out[lname] = {"untouched": len(rows), "summary": summary, "episodes": rows}
+        cell = res.to_dict()
+        out[lname] = {
+            "untouched": len(rows),
+            "summary": summary,
+            "counts": cell["counts"],
+            "rates_touching": cell["rates_touching"],
+            "mean_steps": cell["mean_steps"],
+            "touching_paths": path_stats(touched),
+            "episodes": rows,
+        }
     return out
+
+
+def path_stats(paths: list[np.ndarray]) -> dict:
+    """How the agent moves along the given paths ((L_i, 2) px each): mean number of steps,
+    median over paths of the mean px per step, and median straightness (net displacement
+    over path length, 1 for a straight line)."""
+    if not paths:
+        return {"paths": 0}
+    speed, straight = [], []
+    for p in paths:
+        d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        speed.append(d.mean() if len(d) else 0.0)
+        straight.append(np.linalg.norm(p[-1] - p[0]) / max(d.sum(), 1e-9))
+    return {
+        "paths": len(paths),
+        "mean_steps": round(float(np.mean([len(p) - 1 for p in paths])), 1),
+        "median_px_per_step": round(float(np.median(speed)), 2),
+        "median_straightness": round(float(np.median(straight)), 3),
+    }
+
+
+def demo_path_stats(data: Path, episodes: int = 1000) -> dict:
+    """:func:`path_stats` of the first ``episodes`` demonstrations of a CubeTouch store
+    (their agent positions, start to the step before contact)."""
+    import zarr
+
+    g = zarr.open_group(str(data), mode="r")
+    ends = np.asarray(g["meta"]["episode_ends"][:episodes])
+    pos = np.asarray(g["data"]["agent_pos"][: int(ends[-1])], np.float64)
+    starts = np.concatenate([[0], ends[:-1]])
+    return path_stats([pos[a:b] for a, b in zip(starts, ends, strict=True)])
 
 
 def main(argv: list[str] | None = None) -> int:
