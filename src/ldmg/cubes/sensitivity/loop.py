@@ -232,14 +232,16 @@ def path_stats(paths: list[np.ndarray]) -> dict:
 
 def demo_path_stats(data: Path, episodes: int = 1000) -> dict:
     """:func:`path_stats` of the first ``episodes`` demonstrations of a CubeTouch store
-    (their agent positions, start to the step before contact)."""
+    (their agent positions, start to the state before the last action); ``mean_steps``
+    is their mean number of actions, the episode length the env counts."""
     import zarr
 
     g = zarr.open_group(str(data), mode="r")
     ends = np.asarray(g["meta"]["episode_ends"][:episodes])
     pos = np.asarray(g["data"]["agent_pos"][: int(ends[-1])], np.float64)
     starts = np.concatenate([[0], ends[:-1]])
-    return path_stats([pos[a:b] for a, b in zip(starts, ends, strict=True)])
+    stats = path_stats([pos[a:b] for a, b in zip(starts, ends, strict=True)])
+    return {**stats, "mean_steps": round(float(np.mean(ends - starts)), 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
