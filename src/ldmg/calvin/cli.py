@@ -1,5 +1,5 @@
 """``ldmg calvin SUBCOMMAND``: the CALVIN benchmark's commands (``collect``, ``train``,
-``sets``, ``eval``, ``reproduce``)."""
+``frames``, ``sets``, ``eval``, ``reproduce``)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ FAILED = "<failed>"  # what parse returns after printing a user error (main retu
 SUBCOMMANDS = {
     "collect": ("ldmg.calvin.collect", "scripted play data into a zarr store"),
     "train": ("ldmg.calvin.train", "train the base policy or the dynamics model h_theta"),
+    "frames": ("ldmg.calvin.image", "render static-camera frames of play data (image phi)"),
     "sets": ("ldmg.calvin.sets", "the guidance sets (last frames of scripted demos)"),
     "eval": ("ldmg.calvin.cli_eval", "evaluate guidance rules from the fixed start (Table II)"),
     "reproduce": ("ldmg.calvin.cli_eval", "Table II and Fig. 3 with the shipped models"),

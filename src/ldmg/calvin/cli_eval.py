@@ -93,7 +93,12 @@ class EvalConfig:
     dynamics: Path | None = None
     """dynamics checkpoint directory (None: the shipped one)"""
     sets: Path | None = None
-    """guidance-sets JSON (None: the shipped one)"""
+    """guidance-sets JSON (None: the shipped one for --phi)"""
+    phi: Literal["state", "image"] = "state"
+    """the scorer's phi: the scene state, or the image encoder on frames rendered of the
+    current observation at each re-plan (--encoder; its own --dynamics and --sets)"""
+    encoder: Path | None = None
+    """the image phi's checkpoint directory (--phi image; None: the shipped one)"""
     threads: int = 1
     """torch CPU threads"""
     shard: str = "0/1"
@@ -138,14 +143,18 @@ class EvalConfig:
         parse_shard(self.shard)
         if self.source == "calvin" and not self.data_dir:
             raise ValueError("data_dir: source calvin needs CALVIN's data directory")
+        if self.encoder is not None and self.phi != "image":
+            raise ValueError("encoder: only with --phi image")
 
     def paths(self) -> dict[str, str]:
         from ldmg.calvin.evaluation import default_paths
 
-        d = default_paths()
+        d = default_paths(self.phi)
         got = {"policy": self.policy, "dynamics": self.dynamics, "sets": self.sets}
+        if self.phi == "image":
+            got["encoder"] = self.encoder
         out = {k: str(v if v is not None else d[k]) for k, v in got.items()}
-        for k in ("policy", "dynamics"):
+        for k in [k for k in ("policy", "dynamics", "encoder") if k in out]:
             if not (Path(out[k]) / "config.json").is_file():
                 raise FileNotFoundError(f"--{k}: no checkpoint at {out[k]}")
         if not Path(out["sets"]).is_file():
@@ -157,6 +166,8 @@ class EvalConfig:
         out = {k: getattr(self, k) for k in keys}
         if self.source != "primitives":  # the rebuild's cells keep their earlier specs
             out.update(source=self.source, data_dir=self.data_dir)
+        if self.phi != "state":  # so do the scene-state phi's
+            out["phi"] = self.phi
         return out
 
 
@@ -212,7 +223,7 @@ def _same(existing: dict, cell: Cell) -> bool:
     for d in (spec, want):  # where it ran and with how many threads do not change the cell
         d.pop("out", None)
         d.pop("threads", None)
-        for k in ("policy", "dynamics", "sets"):
+        for k in ("policy", "dynamics", "sets", "encoder"):
             if k in d:
                 d[k] = _model_id(d[k])
     return spec == want
@@ -416,7 +427,8 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     config = json.loads(json.dumps(config, default=str))
     write_results(out / "results.json", config, done)
     if complete:
-        (out / "table.md").write_text(format_table_ii(done, cfg.methods))
+        head = f"phi = {cfg.phi}" + (" (the image encoder)" if cfg.phi == "image" else "")
+        (out / "table.md").write_text(f"{head}.\n\n" + format_table_ii(done, cfg.methods))
         if cfg.figure:
             plot_fig3(out, done, cfg.methods, cfg.seeds[0])
     return {"complete": complete, "cells": len(done), **summary}

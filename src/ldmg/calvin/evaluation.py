@@ -48,9 +48,12 @@ __all__ = [
     "TARGET",
     "CalvinBatchEnv",
     "build_guidance_sets",
+    "build_image_guidance_sets",
+    "check_image_models",
     "default_paths",
     "load_guidance_sets",
     "make_scorer",
+    "read_guidance_sets",
     "run_cell",
     "run_cell_spec",
 ]
@@ -62,8 +65,16 @@ SET_NAMES = ("door_open", "door_close", "switch_on", "button_on")
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "assets" / "checkpoints" / "calvin"
 
 
-def default_paths() -> dict[str, Path]:
-    """The shipped policy, dynamics model and guidance sets."""
+def default_paths(phi: str = "state") -> dict[str, Path]:
+    """The shipped policy, dynamics model and guidance sets (``phi`` "image": h_theta, the
+    sets and the encoder of the image phi)."""
+    if phi == "image":
+        return {
+            "policy": CHECKPOINTS / "policy",
+            "dynamics": CHECKPOINTS / "image_dynamics",
+            "sets": CHECKPOINTS / "guidance_sets_image.json",
+            "encoder": CHECKPOINTS / "image_encoder",
+        }
     return {
         "policy": CHECKPOINTS / "policy",
         "dynamics": CHECKPOINTS / "dynamics",
@@ -146,9 +157,12 @@ def env_pool(n: int, source: str = "primitives", data_dir: str | None = None) ->
 # --------------------------------------------------------------------------- guidance sets
 
 
-def build_guidance_sets(n: int = 10, seed: int = 1000, max_tries: int = 200) -> dict[str, Any]:
+def build_guidance_sets(
+    n: int = 10, seed: int = 1000, max_tries: int = 200, keep_obs: bool = False
+) -> dict[str, Any]:
     """phi of the last frames of ``n`` scripted demos per set (see the module doc):
-    {"phi": {name: (n, 10) list}, "outcomes", "starts", "n", "seed"}."""
+    {"phi": {name: (n, 10) list}, "outcomes", "starts", "n", "seed"}; with ``keep_obs`` also
+    "final_obs" {name: (n, 21) list}, the last frames' policy observations."""
     from ldmg.calvin.env import CalvinTableEnv
     from ldmg.calvin.skills import expected_task, run_skill
 
@@ -162,8 +176,9 @@ def build_guidance_sets(n: int = 10, seed: int = 1000, max_tries: int = 200) -> 
     }
     phis: dict[str, list] = {}
     starts: dict[str, list] = {}
+    finals: dict[str, list] = {}
     for name, (skill, door) in skills.items():
-        phis[name], starts[name] = [], []
+        phis[name], starts[name], finals[name] = [], [], []
         tries = 0
         while len(phis[name]) < n:
             tries += 1
@@ -179,23 +194,58 @@ def build_guidance_sets(n: int = 10, seed: int = 1000, max_tries: int = 200) -> 
             final = policy_obs(demo.final_robot_obs, demo.final_scene_obs)
             phis[name].append(np.round(phi_of_obs(final), 6).tolist())
             starts[name].append(np.round(scene, 6).tolist())
+            if keep_obs:
+                finals[name].append(np.asarray(final, np.float64).tolist())
     env.close()
-    return {"n": n, "seed": seed, "phi": phis, "starts": starts, "keys": SET_NAMES}
+    out = {"n": n, "seed": seed, "phi": phis, "starts": starts, "keys": SET_NAMES}
+    if keep_obs:
+        out["final_obs"] = finals
+    return out
 
 
-def load_guidance_sets(path: str | Path) -> dict[str, torch.Tensor]:
-    """{set name: (n, 10) float32 tensor} from a guidance-sets JSON file."""
+def build_image_guidance_sets(
+    encoder: Any, n: int = 10, seed: int = 1000, source: str = "primitives"
+) -> dict[str, Any]:
+    """The guidance sets of the image phi: the same scripted demos as
+    :func:`build_guidance_sets` (same ``n`` and ``seed``), their last frames rendered
+    (:class:`ldmg.calvin.render.StaticRenderer` at the encoder's image size) and encoded;
+    ``phi`` holds (n, Z) latents, ``final_obs`` the rendered observations, ``encoder`` the
+    encoder's sha256."""
+    from ldmg.calvin.image import renderer_for
+
+    data = build_guidance_sets(n, seed, keep_obs=True)
+    renderer = renderer_for(encoder.config.image_size, source)
+    for name in SET_NAMES:
+        frames = renderer.render_obs(np.asarray(data["final_obs"][name]))
+        with torch.no_grad():
+            z = encoder(torch.from_numpy(frames))
+        data["phi"][name] = np.round(z.numpy().astype(np.float64), 6).tolist()
+    data["phi_kind"] = "image"
+    data["encoder"] = {
+        "path": encoder.checkpoint.get("path"),
+        "sha256": encoder.checkpoint["sha256"],
+        "image_size": encoder.config.image_size,
+    }
+    return data
+
+
+def read_guidance_sets(path: str | Path) -> dict[str, Any]:
+    """The parsed guidance-sets JSON file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no guidance sets at {path} (see `ldmg calvin sets`)")
-    data = json.loads(path.read_text())
+    return json.loads(path.read_text())
+
+
+def load_guidance_sets(path: str | Path, dim: int = PHI_DIM) -> dict[str, torch.Tensor]:
+    """{set name: (n, dim) float32 tensor} from a guidance-sets JSON file (``dim``: phi's
+    size, 10 for the scene state, the encoder's Z for the image phi)."""
+    data = read_guidance_sets(path)
     out = {}
     for name in SET_NAMES:
         t = torch.tensor(data["phi"][name], dtype=torch.float32)
-        if t.ndim != 2 or t.shape[1] != PHI_DIM or not len(t):
-            raise ValueError(
-                f"{path}: set {name!r} must be (n > 0, {PHI_DIM}), got {tuple(t.shape)}"
-            )
+        if t.ndim != 2 or t.shape[1] != dim or not len(t):
+            raise ValueError(f"{path}: set {name!r} must be (n > 0, {dim}), got {tuple(t.shape)}")
         out[name] = t
     return out
 
@@ -212,13 +262,24 @@ class PhiEncoder:
 
 
 def make_scorer(
-    dynamics: Any, sets: dict[str, torch.Tensor], alpha: float = 1.0, metric: str = "l2"
+    dynamics: Any,
+    sets: dict[str, torch.Tensor],
+    alpha: float = 1.0,
+    metric: str = "l2",
+    encoder: Any = None,
 ) -> LatentDynamicsScorer:
-    """Door frames (open + close) as positives; switch-on and button-on as two obstacles."""
+    """Door frames (open + close) as positives; switch-on and button-on as two obstacles.
+    ``encoder``: z_t from the sampler's ``cond`` (None: the scene-state phi,
+    :class:`PhiEncoder`; the image phi: :class:`ldmg.calvin.image.ImagePhi`)."""
     positives = torch.cat([sets["door_open"], sets["door_close"]])
     obstacles = [sets["switch_on"], sets["button_on"]]
     return LatentDynamicsScorer(
-        dynamics, positives, obstacles, encoder=PhiEncoder(), sigma=alpha, metric=metric
+        dynamics,
+        positives,
+        obstacles,
+        encoder=encoder if encoder is not None else PhiEncoder(),
+        sigma=alpha,
+        metric=metric,
     )
 
 
@@ -264,13 +325,26 @@ def run_cell(
     n_action_steps: int | None = None,
     source: str = "primitives",
     data_dir: str | None = None,
+    phi: str = "state",
+    encoder: Any = None,
     progress: bool = False,
 ) -> tuple[CellResult, list[np.ndarray]]:
     """``runs`` rollouts of ``method`` from the fixed start; returns the cell and the TCP
     paths ((L_i, 3) per run). ``source`` / ``data_dir``: the geometry (the project's
-    rebuild, or CALVIN's files from ``data_dir``)."""
+    rebuild, or CALVIN's files from ``data_dir``). ``phi``: "state" (the scene state) or
+    "image" (``encoder``, a :class:`ldmg.calvin.image.CalvinImageEncoder`, on frames the
+    scorer renders of the current observation at each re-plan)."""
     guidance = guidance_config(method, scale, rho, repeats)
-    scorer = make_scorer(dynamics, sets, alpha) if guidance.guided else None
+    image_phi = None
+    if phi == "image" and guidance.guided:
+        from ldmg.calvin.image import ImagePhi, renderer_for
+
+        if encoder is None:
+            raise ValueError("phi image needs the image encoder")
+        image_phi = ImagePhi(encoder, renderer_for(encoder.config.image_size, source, data_dir))
+    elif phi not in ("state", "image"):
+        raise ValueError(f"phi must be 'state' or 'image', got {phi!r}")
+    scorer = make_scorer(dynamics, sets, alpha, encoder=image_phi) if guidance.guided else None
     n_exec = n_action_steps or policy.config.n_action_steps
     envs = env_pool(runs, source, data_dir)
     ep = run_episodes(
@@ -296,9 +370,37 @@ def run_cell(
         target=TARGET,
         avoid=AVOID,
         keep=False,
-        extra={"plans": ep.plans, "denoiser_calls_per_plan": ep.denoiser_calls / max(1, ep.plans)},
+        extra={
+            "plans": ep.plans,
+            "denoiser_calls_per_plan": ep.denoiser_calls / max(1, ep.plans),
+            **(
+                {
+                    "phi_frames_rendered": image_phi.frames,
+                    "phi_render_cpu_s": round(image_phi.render_s, 3),
+                }
+                if image_phi is not None
+                else {}
+            ),
+        },
     )
     return cell, ep.trajectories or []
+
+
+def check_image_models(encoder: Any, dynamics: Any, sets: dict[str, Any], where: Any) -> None:
+    """Raise ValueError unless the dynamics model and the guidance sets were made with this
+    image encoder (their recorded sha256)."""
+    sha = encoder.checkpoint["sha256"]
+    got = dynamics.checkpoint["extra"].get("encoder", {}).get("sha256")
+    if got != sha:
+        raise ValueError(
+            f"dynamics: {where['dynamics']} was trained on encoder {str(got)[:12]}, "
+            f"not {where['encoder']} ({sha[:12]})"
+        )
+    got = sets.get("encoder", {}).get("sha256")
+    if got != sha:
+        raise ValueError(
+            f"sets: {where['sets']} were encoded by {str(got)[:12]}, not {where['encoder']}"
+        )
 
 
 def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
@@ -313,10 +415,24 @@ def run_cell_spec(spec: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(int(spec.get("threads", 1)))
     policy = _load_once(spec["policy"], "policy")
     dynamics = _load_once(spec["dynamics"], DYNAMICS_KIND)
-    sets = load_guidance_sets(spec["sets"])
+    encoder = None
+    if spec.get("encoder"):
+        from ldmg.calvin.image import ENCODER_KIND
+
+        encoder = _load_once(spec["encoder"], ENCODER_KIND)
+        check_image_models(encoder, dynamics, read_guidance_sets(spec["sets"]), spec)
+    dim = encoder.latent_dim if encoder is not None else PHI_DIM
+    sets = load_guidance_sets(spec["sets"], dim)
     t0, c0 = time.perf_counter(), time.process_time()
     cell, paths = run_cell(
-        policy, dynamics, sets, spec["method"], spec["runs"], spec["seed"], **spec["settings"]
+        policy,
+        dynamics,
+        sets,
+        spec["method"],
+        spec["runs"],
+        spec["seed"],
+        encoder=encoder,
+        **spec["settings"],
     )
     out = Path(spec["out"]) / "paths"
     out.mkdir(parents=True, exist_ok=True)

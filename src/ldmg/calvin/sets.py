@@ -1,6 +1,8 @@
 """``ldmg calvin sets``: the guidance sets (phi of the last frames of scripted demos: 10
 door-open, 10 door-close, 10 switch-on, 10 button-on; see
-:func:`ldmg.calvin.evaluation.build_guidance_sets`) into a JSON file."""
+:func:`ldmg.calvin.evaluation.build_guidance_sets`) into a JSON file. With ``--encoder DIR``
+the same demos' last frames are rendered and encoded by that image phi
+(:func:`ldmg.calvin.evaluation.build_image_guidance_sets`)."""
 
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ class SetsConfig:
     """demonstrations per set"""
     seed: int = 1000
     """seed of the demos' starts and action noise"""
+    encoder: Path | None = None
+    """an image phi checkpoint (``ldmg calvin train encoder``): the sets are its latents of
+    the demos' rendered last frames (None: the scene-state phi)"""
 
     def __post_init__(self) -> None:
         if not 1 <= self.n <= 1000:
@@ -37,12 +42,19 @@ def parse(argv: list[str], prog: str = "ldmg calvin sets") -> SetsConfig:
 
 
 def main(cfg: SetsConfig) -> int:
-    from ldmg.calvin.evaluation import build_guidance_sets
+    from ldmg.calvin.evaluation import build_guidance_sets, build_image_guidance_sets
 
     c0 = time.process_time()
-    data = build_guidance_sets(cfg.n, cfg.seed)
+    command = f"ldmg calvin sets --n {cfg.n} --seed {cfg.seed}"
+    if cfg.encoder is not None:
+        from ldmg.calvin.image import load_encoder
+
+        data = build_image_guidance_sets(load_encoder(cfg.encoder), cfg.n, cfg.seed)
+        command += f" --encoder {cfg.encoder}"
+    else:
+        data = build_guidance_sets(cfg.n, cfg.seed)
     data["cpu_s"] = round(time.process_time() - c0, 2)
-    data["command"] = f"ldmg calvin sets --n {cfg.n} --seed {cfg.seed}"
+    data["command"] = command
     Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
     Path(cfg.out).write_text(json.dumps(data, indent=1) + "\n")
     print(f"{cfg.out}: {', '.join(f'{k} {len(v)}' for k, v in data['phi'].items())}")

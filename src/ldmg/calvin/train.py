@@ -1,5 +1,7 @@
-"""``ldmg calvin train policy|dynamics``: the base policy and the dynamics model h_theta on
-CALVIN play data, through the shared training loop (:mod:`ldmg.training`).
+"""``ldmg calvin train policy|dynamics|encoder|dynamics-image``: the base policy and the
+dynamics model h_theta on CALVIN play data, through the shared training loop
+(:mod:`ldmg.training`); ``encoder`` and ``dynamics-image`` are the image phi and h_theta on
+its latents (:mod:`ldmg.calvin.image`).
 
 - **policy**: :class:`~ldmg.models.policy.DiffusionPolicy` on the 21-D observation of
   :func:`ldmg.calvin.data.policy_obs` (robot_obs + scene state), 2 observations, 16-step
@@ -31,6 +33,12 @@ import torch
 from torch import nn
 
 from ldmg.calvin.data import EE_UNIT, OBS_DIM, PHI_DIM, PHI_KEYS, load_split
+from ldmg.calvin.image import (
+    CalvinTrainEncoderConfig,
+    CalvinTrainImageDynamicsConfig,
+    train_encoder,
+    train_image_dynamics,
+)
 from ldmg.harness.cli import CliError, legacy_argv, parse_typed
 from ldmg.models.config import from_dict
 from ldmg.models.dynamics import DynamicsConfig, LatentDynamics
@@ -164,7 +172,9 @@ def dynamics_mse(
     return out
 
 
-def dynamics_task(cfg: CalvinTrainDynamicsConfig, split: Split) -> Task:
+def dynamics_task(cfg: Any, split: Split, extra: dict | None = None) -> Task:
+    """h_theta's task on windows with ``phi_t`` / ``target`` (``cfg``: a dynamics training
+    config; ``extra``: what the checkpoint records about phi, default the scene state)."""
     torch.manual_seed(cfg.seed)
     model = LatentDynamics(cfg.dynamics)
     val = to_batch(split.val.gather(fixed_indices(len(split.val), cfg.val_windows, VAL_SEED)))
@@ -180,7 +190,8 @@ def dynamics_task(cfg: CalvinTrainDynamicsConfig, split: Split) -> Task:
         row["score"] = -sum(res.values()) / len(res)
         return row
 
-    extra = {"phi": {"keys": list(PHI_KEYS), "ee_unit_m": EE_UNIT, "kind": "scene_state"}}
+    if extra is None:
+        extra = {"phi": {"keys": list(PHI_KEYS), "ee_unit_m": EE_UNIT, "kind": "scene_state"}}
     return Task(model, cfg.dynamics, step_loss, evaluate, select="best", extra=extra)
 
 
@@ -214,10 +225,35 @@ class TrainDynamicsCommand:
     """fail unless --out holds a checkpoint"""
 
 
-COMMANDS: dict[str, type] = {"policy": TrainPolicyCommand, "dynamics": TrainDynamicsCommand}
+@dataclass(frozen=True)
+class TrainEncoderCommand:
+    """Train the CALVIN image phi (an autoencoder on frames of ``ldmg calvin frames``; the run
+    directory is --out; a directory holding a checkpoint is resumed)."""
+
+    train: CalvinTrainEncoderConfig = field(default_factory=CalvinTrainEncoderConfig)
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+
+
+@dataclass(frozen=True)
+class TrainImageDynamicsCommand:
+    """Train h_theta on the image phi's latents (--encoder, --frames; the run directory is
+    --out; a directory holding a checkpoint is resumed)."""
+
+    train: CalvinTrainImageDynamicsConfig = field(default_factory=CalvinTrainImageDynamicsConfig)
+    resume: bool = False
+    """fail unless --out holds a checkpoint"""
+
+
+COMMANDS: dict[str, type] = {
+    "policy": TrainPolicyCommand,
+    "dynamics": TrainDynamicsCommand,
+    "encoder": TrainEncoderCommand,
+    "dynamics-image": TrainImageDynamicsCommand,
+}
 ALIASES = {"--threads": "--num-threads", "--no-ema": "--no-use-ema"}
 COMMA_LISTS = ("--down-dims", "--eval-ks")
-USAGE = "usage: ldmg calvin train {policy,dynamics} [--help] [FLAGS]"
+USAGE = "usage: ldmg calvin train {policy,dynamics,encoder,dynamics-image} [--help] [FLAGS]"
 
 
 def parse(argv: list[str], prog: str = "ldmg calvin train") -> Any:
@@ -227,7 +263,7 @@ def parse(argv: list[str], prog: str = "ldmg calvin train") -> Any:
         raise SystemExit(0 if argv else 2)
     what, rest = argv[0], argv[1:]
     if what not in COMMANDS:
-        raise CliError(f"choose policy or dynamics, got {what!r} ({USAGE})")
+        raise CliError(f"choose one of {', '.join(COMMANDS)}, got {what!r} ({USAGE})")
     rest = legacy_argv(rest, ALIASES, COMMA_LISTS)
     return parse_typed(COMMANDS[what], rest, f"{prog} {what}")
 
@@ -236,6 +272,12 @@ def main(cmd: Any) -> int:
     cfg = cmd.train
     if cmd.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
         raise CliError(f"--resume but {cfg.out} has no checkpoint")
-    run = train_policy if isinstance(cmd, TrainPolicyCommand) else train_dynamics
+    runs = {
+        TrainPolicyCommand: train_policy,
+        TrainDynamicsCommand: train_dynamics,
+        TrainEncoderCommand: train_encoder,
+        TrainImageDynamicsCommand: train_image_dynamics,
+    }
+    run = runs[type(cmd)]
     print(json.dumps(run(cfg), indent=2, sort_keys=True))
     return 0

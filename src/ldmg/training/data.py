@@ -30,6 +30,21 @@ class Split:
     info: dict[str, Any]
 
 
+class FrameWindows:
+    """Rendered frames (N, 3, S, S) uint8 as training-loop windows: ``obs`` the images,
+    ``action`` an empty (B, 0) array (an autoencoder sees no actions)."""
+
+    def __init__(self, images: np.ndarray) -> None:
+        self.images = np.ascontiguousarray(images, np.uint8)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        idx = np.asarray(idx, np.int64)
+        return {"obs": self.images[idx], "action": np.zeros((len(idx), 0), np.float32)}
+
+
 def jsonable(v: Any) -> bool:
     return isinstance(v, (str, int, float, bool, type(None))) or (
         isinstance(v, (list, tuple)) and all(jsonable(x) for x in v)

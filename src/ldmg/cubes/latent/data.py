@@ -4,7 +4,8 @@
   records the state *before* every action, so it ends one step short of the contact; the
   touch frame is re-simulated from the last stored state (velocity included) and the last
   action, exactly as the env ran it.
-- :class:`FrameWindows`: rendered frames for the autoencoder (uint8 images).
+- :class:`FrameWindows`: rendered frames for the autoencoder (uint8 images; the shared
+  :class:`ldmg.training.data.FrameWindows`).
 - :class:`LatentCache`: phi of every ``stride``-th frame of a set of episodes, plus each
   episode's touch frame, computed once with the frozen encoder and saved (safetensors +
   JSON), so the dynamics model trains on cached latents only.
@@ -32,6 +33,7 @@ from tqdm.auto import tqdm
 
 from ldmg.cubes.data import STATE_KEYS, CubeDataset
 from ldmg.models.io import write_json, write_safetensors
+from ldmg.training.data import FrameWindows  # shared; re-exported here
 
 __all__ = [
     "FrameWindows",
@@ -97,21 +99,6 @@ def sample_frames(
         for k in STATE_KEYS:
             states[k][is_touch] = touch[k]
     return states
-
-
-class FrameWindows:
-    """Rendered frames (N, 3, S, S) uint8 as training-loop windows: ``obs`` the images,
-    ``action`` an empty (B, 0) array (the autoencoder sees no actions)."""
-
-    def __init__(self, images: np.ndarray) -> None:
-        self.images = np.ascontiguousarray(images, np.uint8)
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        idx = np.asarray(idx, np.int64)
-        return {"obs": self.images[idx], "action": np.zeros((len(idx), 0), np.float32)}
 
 
 def _episodes_digest(episodes: np.ndarray) -> str:

@@ -2,7 +2,8 @@
 
 Two kinds, one module (:class:`ObservationEncoder`, configured by :class:`EncoderConfig`):
 
-- ``phi="image"``: a small convolutional autoencoder on the scene rendered from the state
+- ``phi="image"``: a small convolutional autoencoder (the shared
+  :class:`ldmg.models.encoder.ConvAutoencoder`) on the scene rendered from the state
   with :func:`ldmg.cubes.render.render_batch` at ``image_size`` x ``image_size`` (default
   32: a cube is 2.5 px, the agent disc 2.5 px across, both antialiased). Trained
   self-supervised (pixel reconstruction, no outcome labels); its bottleneck is the latent.
@@ -22,7 +23,6 @@ about 2 whatever the encoder. ``sigma`` (eq. 1) then has the same meaning for ev
 from __future__ import annotations
 
 import itertools
-import math
 import multiprocessing as mp
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -32,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from ldmg.models.config import check_choice, check_float, check_int
+from ldmg.models.encoder import ConvAutoencoder, check_image_size, standardizer_stats
 
 PHIS = ("image", "state")
 STATE_DIM = 10  # agent xy + four cube xy (the env's state observation)
@@ -56,9 +57,7 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         check_choice("phi", self.phi, PHIS)
-        check_int("image_size", self.image_size, 16, 128)
-        if self.image_size & (self.image_size - 1):
-            raise ValueError(f"image_size must be a power of two, got {self.image_size}")
+        check_image_size("image_size", self.image_size)
         check_int("latent_dim", self.latent_dim, 1, 4096)
         if self.phi == "state" and self.latent_dim != STATE_DIM:
             raise ValueError(
@@ -67,55 +66,6 @@ class EncoderConfig:
             )
         check_int("width", self.width, 4, 512)
         check_float("fg_weight", self.fg_weight, 1.0, 1000.0)
-
-
-def _add_coords(x: Tensor) -> Tensor:
-    """Append two channels of pixel coordinates in [-1, 1] (CoordConv): positions become
-    easy to read out through the fully connected bottleneck."""
-    b, _, h, w = x.shape
-    ys = torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device)
-    xs = torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device)
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    return torch.cat([x, gx.expand(b, 1, h, w), gy.expand(b, 1, h, w)], dim=1)
-
-
-def _block(c_in: int, c_out: int, conv: type[nn.Module], **kw) -> nn.Sequential:
-    return nn.Sequential(conv(c_in, c_out, **kw), nn.GroupNorm(min(8, c_out), c_out), nn.Mish())
-
-
-class ConvAutoencoder(nn.Module):
-    """image (B, 3, S, S) in [0, 1] -> latent (B, Z) -> reconstruction logits (B, 3, S, S).
-
-    Strided 4x4 convolutions halve the resolution from S down to 4 x 4 (channels
-    width, 2 width, then 4 width), then one linear layer to Z; the decoder mirrors it with
-    transposed convolutions and a final 3 x 3 convolution to RGB.
-    """
-
-    def __init__(self, image_size: int, latent_dim: int, width: int) -> None:
-        super().__init__()
-        n_down = int(math.log2(image_size // 4))
-        chans = [3 + 2] + [min(width * 2**i, 4 * width) for i in range(n_down)]
-        down = {"kernel_size": 4, "stride": 2, "padding": 1}
-        self.enc = nn.Sequential(
-            *[_block(chans[i], chans[i + 1], nn.Conv2d, **down) for i in range(n_down)]
-        )
-        self.top = (chans[-1], 4, 4)
-        flat = chans[-1] * 16
-        self.to_latent = nn.Linear(flat, latent_dim)
-        self.from_latent = nn.Sequential(nn.Linear(latent_dim, flat), nn.Mish())
-        up = [max(c, width) for c in chans[1:]]  # decoder widths, top down: ..., width
-        dec: list[nn.Module] = [
-            _block(up[i], up[i - 1], nn.ConvTranspose2d, **down) for i in range(n_down - 1, 0, -1)
-        ]
-        dec.append(_block(up[0], width, nn.ConvTranspose2d, **down))
-        dec.append(nn.Conv2d(width, 3, kernel_size=3, padding=1))
-        self.dec = nn.Sequential(*dec)
-
-    def encode(self, image: Tensor) -> Tensor:
-        return self.to_latent(self.enc(_add_coords(image * 2.0 - 1.0)).flatten(1))
-
-    def decode(self, latent: Tensor) -> Tensor:
-        return self.dec(self.from_latent(latent).view(-1, *self.top))
 
 
 def _render_part(args: tuple) -> np.ndarray:
@@ -203,12 +153,10 @@ class ObservationEncoder(nn.Module):
     @torch.no_grad()
     def fit_standardizer(self, raw_latents: Tensor) -> dict[str, float]:
         """Set mean and scale from raw latents (N, Z) of training frames; returns a summary."""
-        z = raw_latents.double()
-        mean = z.mean(0)
-        scale = (z - mean).pow(2).sum(-1).mean().sqrt().clamp_min(1e-8)
-        self.latent_mean.copy_(mean.float())
-        self.latent_scale.copy_(scale.float())
-        return {"frames": len(z), "scale": float(scale)}
+        mean, scale = standardizer_stats(raw_latents)
+        self.latent_mean.copy_(mean)
+        self.latent_scale.copy_(scale)
+        return {"frames": len(raw_latents), "scale": float(scale)}
 
     # -- training (image) -----------------------------------------------------------------
     def reconstruction_loss(self, images: Tensor) -> Tensor:
