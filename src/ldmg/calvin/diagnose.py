@@ -1,13 +1,16 @@
-"""``python -m ldmg.calvin.diagnose [--alpha A] [--n N] [--seed S]``: the scorer's distances
+"""``python -m ldmg.calvin.diagnose [--alpha A] [--n N] [--seed S] [--phi image]``: the
+scorer's distances
 at the fixed start for N unguided chunks of the shipped policy (d+, each obstacle's eq. 4
 soft-min d_j, the share of chunks with d_j <= 0, where Gamma_j = 1 and LDMG's lambda_n = 0,
 the mean cosine between f and each grad d_j (the direction away from obstacle j), and the
-mean norms of f and grad d_j), printed as JSON."""
+mean norms of f and grad d_j), printed as JSON. ``--phi image``: the shipped image phi's
+h_theta, sets and encoder (z_t from the rendered start frame)."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -29,6 +32,8 @@ class DiagnoseConfig:
     """the sampler's seed"""
     repeats: int = 4
     """M same-k repeats of the unguided sampler"""
+    phi: Literal["state", "image"] = "state"
+    """the scorer's phi (the shipped models of that phi)"""
 
     def __post_init__(self) -> None:
         if not 0 < self.alpha < 1e6:
@@ -51,10 +56,16 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 
     torch.set_num_threads(1)
-    p = default_paths()
+    p = default_paths(cfg.phi)
     policy = load_checkpoint(p["policy"], "policy")
     dynamics = load_checkpoint(p["dynamics"], DYNAMICS_KIND)
-    sets = load_guidance_sets(p["sets"])
+    encoder, image_phi = None, None
+    if cfg.phi == "image":
+        from ldmg.calvin.image import ImagePhi, load_encoder, renderer_for
+
+        encoder = load_encoder(p["encoder"])
+        image_phi = ImagePhi(encoder, renderer_for(encoder.config.image_size))
+    sets = load_guidance_sets(p["sets"], encoder.latent_dim if encoder is not None else 10)
     first = CalvinBatchEnv(env_pool(1)).reset([0])
     obs = torch.as_tensor(np.repeat(first[:, None], policy.config.obs_horizon, 1))
     obs = obs.repeat(cfg.n, 1, 1)
@@ -63,12 +74,13 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     )
     gen = torch.Generator().manual_seed(cfg.seed)
     chunk = policy.predict_action(obs, sampler=sampler, generator=gen)["action_pred"]
-    s = make_scorer(dynamics, sets, cfg.alpha)(
+    s = make_scorer(dynamics, sets, cfg.alpha, encoder=image_phi)(
         chunk, torch.zeros(cfg.n, dtype=torch.long), policy.make_cond(obs)
     )
     d = s.dist.numpy()
     names = ("switch_on", "button_on")
     return {
+        "phi": cfg.phi,
         "alpha": cfg.alpha,
         "n": cfg.n,
         "d_pos_mean": float(s.d_pos.mean()),
