@@ -58,7 +58,7 @@ def test_encoder_round_trip_and_config_errors():
         loss = enc.reconstruction_loss(x)
         loss.backward()
         opt.step()
-    assert float(loss) < first
+    assert float(loss.detach()) < first
     stats = enc.fit_standardizer(encode_frames(enc, frames, raw=True))
     z = encode_frames(enc, frames)
     assert z.shape == (6, 4) and stats["frames"] == 6

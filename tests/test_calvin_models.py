@@ -206,7 +206,7 @@ def test_eval_tiny_cell_schema_and_resume(tiny, tmp_path):
         (["calvin", "eval", "--methods", "none,bogus"], "unknown method 'bogus'"),
         (["calvin", "eval", "--policy", "/nonexistent"], "--policy: no checkpoint"),
         (["calvin", "train", "policy", "--steps", "0"], "steps must be an integer >= 1"),
-        (["calvin", "train", "bogus"], "choose policy or dynamics"),
+        (["calvin", "train", "bogus"], "choose one of policy, dynamics"),
         (["calvin", "sets", "--n", "0"], "n must be in [1, 1000], got 0"),
         (["calvin", "eval", "--source", "calvin"], "source calvin needs CALVIN's data directory"),
         (["calvin", "eval", "--seeds", "0,0"], "seeds must be distinct"),
