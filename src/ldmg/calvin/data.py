@@ -101,6 +101,24 @@ def load_play(path: str | Path) -> dict[str, Any]:
     }
 
 
+def window_obs_action(
+    play: dict[str, Any],
+    t: np.ndarray,
+    s: np.ndarray,
+    n: np.ndarray,
+    obs_horizon: int,
+    horizon: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The windows at steps ``t`` (B,) of episodes starting at rows ``s`` (B,) with lengths
+    ``n`` (B,): observations (B, obs_horizon, 21), the first repeated before the start, and
+    the action chunk (B, horizon, 7), actions t .. t + horizon - 1, the last repeated past
+    the end."""
+    to = np.arange(-obs_horizon + 1, 1)
+    obs = play["obs"][s[:, None] + np.clip(t[:, None] + to[None], 0, None)]
+    act_t = np.minimum(t[:, None] + np.arange(horizon)[None], n[:, None] - 1)
+    return obs, play["action"][s[:, None] + act_t]
+
+
 class CalvinWindows:
     """Every step of the chosen episodes as a training window (see the module doc)."""
 
@@ -125,11 +143,7 @@ class CalvinWindows:
     def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         idx = np.asarray(idx, np.int64)
         t, s, n, ep = self.t[idx], self.start[idx], self.length[idx], self.ep[idx]
-        to = np.arange(-self.obs_horizon + 1, 1)
-        obs_t = np.clip(t[:, None] + to[None], 0, None)
-        obs = self.play["obs"][s[:, None] + obs_t]
-        act_t = np.minimum(t[:, None] + np.arange(self.horizon)[None], n[:, None] - 1)
-        action = self.play["action"][s[:, None] + act_t]
+        obs, action = window_obs_action(self.play, t, s, n, self.obs_horizon, self.horizon)
         phi_t = phi_of_obs(obs[:, -1])
         nxt = t + self.horizon
         inside = nxt < n

@@ -34,11 +34,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ldmg.calvin.data import load_play
+from ldmg.calvin.data import load_play, window_obs_action
 from ldmg.harness.cli import CliError, parse_typed
 from ldmg.models.config import check_choice, check_int, from_dict
 from ldmg.models.dynamics import DynamicsConfig
-from ldmg.models.encoder import ConvAutoencoder, check_image_size, standardizer_stats
+from ldmg.models.encoder import ConvAutoencoder, StandardizedLatent, check_image_size
 from ldmg.models.io import load_checkpoint, register_model_kind
 from ldmg.training.config import TrainCommon
 from ldmg.training.data import FrameWindows, Split
@@ -82,38 +82,22 @@ class ImageEncoderConfig:
         check_int("width", self.width, 4, 512)
 
 
-class CalvinImageEncoder(nn.Module):
+class CalvinImageEncoder(StandardizedLatent):
     """phi: frames (B, 3, S, S) uint8 (or float in [0, 255]) -> standardised latents (B, Z)."""
 
     def __init__(self, config: ImageEncoderConfig | None = None) -> None:
-        super().__init__()
-        self.config = config = config or ImageEncoderConfig()
+        config = config or ImageEncoderConfig()
+        super().__init__(config.latent_dim)
+        self.config = config
         self.autoencoder = ConvAutoencoder(config.image_size, config.latent_dim, config.width)
-        self.register_buffer("latent_mean", torch.zeros(config.latent_dim))
-        self.register_buffer("latent_scale", torch.ones(()))
-
-    @property
-    def latent_dim(self) -> int:
-        return self.config.latent_dim
 
     def raw(self, images: Tensor) -> Tensor:
         return self.autoencoder.encode(images.float() / 255.0)
 
-    def forward(self, images: Tensor) -> Tensor:
-        return (self.raw(images) - self.latent_mean) / self.latent_scale
-
     def reconstruction_loss(self, images: Tensor) -> Tensor:
         """Plain pixel MSE (per pixel and channel) of the reconstruction, images in [0, 255]."""
         x = images.float() / 255.0
-        recon = torch.sigmoid(self.autoencoder.decode(self.autoencoder.encode(x)))
-        return (recon - x).pow(2).mean()
-
-    @torch.no_grad()
-    def fit_standardizer(self, raw_latents: Tensor) -> dict[str, float]:
-        mean, scale = standardizer_stats(raw_latents)
-        self.latent_mean.copy_(mean)
-        self.latent_scale.copy_(scale)
-        return {"frames": len(raw_latents), "scale": float(scale)}
+        return (self.autoencoder.reconstruct(x) - x).pow(2).mean()
 
 
 register_model_kind(ENCODER_KIND, ImageEncoderConfig, CalvinImageEncoder)
@@ -491,12 +475,10 @@ class ImageWindows:
     def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         idx = np.asarray(idx, np.int64)
         t, s, n, ep = self.t[idx], self.start[idx], self.length[idx], self.ep[idx]
-        to = np.arange(-self.obs_horizon + 1, 1)
-        obs = self.play["obs"][s[:, None] + np.clip(t[:, None] + to[None], 0, None)]
-        act_t = np.minimum(t[:, None] + np.arange(self.horizon)[None], n[:, None] - 1)
+        obs, action = window_obs_action(self.play, t, s, n, self.obs_horizon, self.horizon)
         return {
             "obs": obs,
-            "action": self.play["action"][s[:, None] + act_t],
+            "action": action,
             "label": self.play["label"][ep],
             "phi_t": self.latents[self.row[idx]],
             "target": self.latents[self.target_row[idx]],

@@ -77,6 +77,40 @@ class ConvAutoencoder(nn.Module):
     def decode(self, latent: Tensor) -> Tensor:
         return self.dec(self.from_latent(latent).view(-1, *self.top))
 
+    def reconstruct(self, image: Tensor) -> Tensor:
+        """The reconstruction (B, 3, S, S) in [0, 1] of ``image`` (B, 3, S, S) in [0, 1]."""
+        return torch.sigmoid(self.decode(self.encode(image)))
+
+
+class StandardizedLatent(nn.Module):
+    """phi(x) = (raw(x) - latent_mean) / latent_scale, (B, Z): a subclass defines ``raw``;
+    :meth:`fit_standardizer` sets the buffers from training latents (E ||phi||^2 = 1)."""
+
+    def __init__(self, latent_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("latent_mean", torch.zeros(latent_dim))
+        self.register_buffer("latent_scale", torch.ones(()))
+
+    @property
+    def latent_dim(self) -> int:
+        return int(self.latent_mean.shape[0])
+
+    def raw(self, x: Tensor) -> Tensor:
+        """The unstandardised latent (B, Z)."""
+        raise NotImplementedError
+
+    def forward(self, x: Tensor) -> Tensor:
+        """phi(x) (B, Z), standardised."""
+        return (self.raw(x) - self.latent_mean) / self.latent_scale
+
+    @torch.no_grad()
+    def fit_standardizer(self, raw_latents: Tensor) -> dict[str, float]:
+        """Set mean and scale from raw latents (N, Z) of training frames; returns a summary."""
+        mean, scale = standardizer_stats(raw_latents)
+        self.latent_mean.copy_(mean)
+        self.latent_scale.copy_(scale)
+        return {"frames": len(raw_latents), "scale": float(scale)}
+
 
 @torch.no_grad()
 def standardizer_stats(raw_latents: Tensor) -> tuple[Tensor, Tensor]:

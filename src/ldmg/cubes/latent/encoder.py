@@ -29,10 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ldmg.models.config import check_choice, check_float, check_int
-from ldmg.models.encoder import ConvAutoencoder, check_image_size, standardizer_stats
+from ldmg.models.encoder import ConvAutoencoder, StandardizedLatent, check_image_size
 
 PHIS = ("image", "state")
 STATE_DIM = 10  # agent xy + four cube xy (the env's state observation)
@@ -97,21 +97,16 @@ def render_frames(
         return np.ascontiguousarray(np.concatenate(pool.map(_render_part, jobs)))
 
 
-class ObservationEncoder(nn.Module):
+class ObservationEncoder(StandardizedLatent):
     """phi, see the module docstring. Inputs by kind: "image" takes (B, 3, S, S) images
     (uint8 or float in [0, 255]); "state" takes (B, 10) state observations."""
 
     def __init__(self, config: EncoderConfig | None = None) -> None:
-        super().__init__()
-        self.config = config = config or EncoderConfig()
+        config = config or EncoderConfig()
+        super().__init__(config.latent_dim)
+        self.config = config
         if config.phi == "image":
             self.autoencoder = ConvAutoencoder(config.image_size, config.latent_dim, config.width)
-        self.register_buffer("latent_mean", torch.zeros(config.latent_dim))
-        self.register_buffer("latent_scale", torch.ones(()))
-
-    @property
-    def latent_dim(self) -> int:
-        return self.config.latent_dim
 
     # -- inputs ---------------------------------------------------------------------------
     def preprocess(self, states: Mapping[str, np.ndarray], workers: int = 1) -> Tensor:
@@ -134,10 +129,6 @@ class ObservationEncoder(nn.Module):
             return x.float()
         return self.autoencoder.encode(x.float() / 255.0)
 
-    def forward(self, x: Tensor) -> Tensor:
-        """phi(x) (B, Z), standardised."""
-        return (self.raw(x) - self.latent_mean) / self.latent_scale
-
     @torch.no_grad()
     def encode_states(
         self, states: Mapping[str, np.ndarray], batch: int = 2048, workers: int = 1
@@ -150,14 +141,6 @@ class ObservationEncoder(nn.Module):
             out.append(self(self.preprocess(part, workers)))
         return torch.cat(out) if out else torch.zeros(0, self.latent_dim)
 
-    @torch.no_grad()
-    def fit_standardizer(self, raw_latents: Tensor) -> dict[str, float]:
-        """Set mean and scale from raw latents (N, Z) of training frames; returns a summary."""
-        mean, scale = standardizer_stats(raw_latents)
-        self.latent_mean.copy_(mean)
-        self.latent_scale.copy_(scale)
-        return {"frames": len(raw_latents), "scale": float(scale)}
-
     # -- training (image) -----------------------------------------------------------------
     def reconstruction_loss(self, images: Tensor) -> Tensor:
         """Weighted MSE of the autoencoder's reconstruction of ``images`` (B, 3, S, S) in
@@ -165,8 +148,7 @@ class ObservationEncoder(nn.Module):
         if self.config.phi != "image":
             raise ValueError("only phi='image' has a reconstruction loss")
         x = images.float() / 255.0
-        recon = torch.sigmoid(self.autoencoder.decode(self.autoencoder.encode(x)))
-        err = (recon - x).pow(2)
+        err = (self.autoencoder.reconstruct(x) - x).pow(2)
         if self.config.fg_weight == 1.0:
             return err.mean()
         fg = (x < 0.98).any(dim=1, keepdim=True).to(x.dtype)
