@@ -16,6 +16,7 @@ from ldmg.cubes.oracle import (
     OracleConfig,
     OracleScorer,
     OracleScorerFactory,
+    path_jacobian,
     simulate_path,
     square_sdf,
 )
@@ -23,6 +24,7 @@ from ldmg.guidance import RULES
 from ldmg.models.policy import DiffusionPolicy, PolicyConfig
 from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 from ldmg.schedule import NoiseScheduleConfig
+from ldmg.scorers import batched_gradients
 
 F64 = torch.float64
 CORNER_CUBES = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0]])
@@ -114,7 +116,7 @@ def _toy_denoiser(d: int):
     w = torch.randn(d, d, generator=torch.Generator().manual_seed(2), dtype=F64) / d**0.5
 
     def denoise(x, k, cond):
-        z = x.flatten(1) @ w + 0.01 * k[:, None].to(x.dtype)
+        z = x.flatten(1) @ w.to(x.dtype) + 0.01 * k[:, None].to(x.dtype)
         return torch.tanh(z).view_as(x)
 
     return denoise
@@ -193,6 +195,49 @@ def test_straight_through_is_exact_forward_and_nonvanishing():
     hard, st = scores("hard", near, 8), scores("straight_through", near, 8)
     torch.testing.assert_close(st.f, hard.f, rtol=1e-12, atol=0)
     torch.testing.assert_close(st.dist_grad, hard.dist_grad, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("variant", ["path", "endpoint"])
+@pytest.mark.parametrize("chunk", ["direct", "x0_hat"])
+def test_linear_gradient_equals_autograd_through_the_substeps(variant, chunk):
+    """The straight-through fast path (simulate without autograd, chain through the PD law's
+    constant Jacobian) gives autograd's float32 gradients bit for bit, saturation included."""
+    g = torch.Generator().manual_seed(5)
+    b = 64
+    agent = torch.rand(b, 2, generator=g) * 400 + 50
+    vel = torch.randn(b, 2, generator=g) * 300  # starts fast: the acceleration clamp saturates
+    cubes = torch.rand(b, 4, 2, generator=g) * 400 + 50
+    angle = torch.rand(b, 4, generator=g) * 3
+    cfg = OracleConfig(variant=variant, chunk=chunk)
+    sc = OracleScorer(agent, vel, cubes, angle, 0, [1, 2, 3], 14, cfg, _toy_denoiser(32), ALPHAS)
+    assert sc.linear_gradient
+    x = torch.randn(b, 16, 2, generator=g) * 0.9  # beyond [-1, 1] too: the box clamp saturates
+    k = torch.randint(0, 100, (b,), generator=g)
+    s = sc(x, k, None)
+    xx = x.detach().requires_grad_(True)
+    values = sc.distances(sc.clean_estimate(xx, k, None))
+    ref = batched_gradients(values, xx)
+    assert torch.equal(s.d_pos, values[:, 0].detach().float())
+    assert torch.equal(s.dist, values[:, 1:].detach().float())
+    assert torch.equal(s.f, ref[:, 0].float()) and torch.equal(s.dist_grad, ref[:, 1:].float())
+    assert s.f.abs().amax() > 0.1
+    hard_cfg = OracleConfig(chunk="direct", clip="hard")
+    hard = OracleScorer(agent, vel, cubes, angle, 0, [1], 14, hard_cfg)
+    assert not hard.linear_gradient
+
+
+def test_path_jacobian_is_the_linear_response():
+    n = 5
+    jac = path_jacobian(n)
+    assert jac.shape == (n * 10, n)
+    assert torch.equal(jac[:10, 1:], torch.zeros(10, n - 1, dtype=F64))  # causal
+    a = torch.randn(1, n, 2, dtype=F64) * 1e-3  # tiny targets around the start: no clamp
+    start = torch.tensor([[256.0, 256.0]], dtype=F64)
+    a0 = px_to_action(start)[:, None].expand(1, n, 2)
+    moved = simulate_path(start, torch.zeros(1, 2, dtype=F64), a0 + a)
+    rest = simulate_path(start, torch.zeros(1, 2, dtype=F64), a0)
+    linear = torch.einsum("nt,btd->bnd", jac, a)
+    torch.testing.assert_close(moved - rest, linear, rtol=1e-9, atol=1e-9)
 
 
 def test_signs_follow_the_latent_scorer():

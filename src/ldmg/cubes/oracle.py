@@ -54,6 +54,7 @@ from ldmg.cubes.constants import (
     KD,
     KP,
     SUBSTEPS,
+    WORLD,
     action_to_px,
 )
 from ldmg.cubes.layouts import Layout, get_layout
@@ -216,7 +217,10 @@ class OracleScorer:
 
     def distances(self, chunk: Tensor) -> Tensor:
         """(B, 1 + J): d+ then each d_j for a clean chunk (B, T, 2), differentiable."""
-        p = self.path(chunk)
+        return self.path_distances(self.path(chunk))
+
+    def path_distances(self, p: Tensor) -> Tensor:
+        """(B, 1 + J): d+ then each d_j for a simulated path p (B, N, 2), differentiable."""
         if self.config.variant == "endpoint":
             p = p[:, -1:]
         cost = square_sdf(p, self.cube_pos, self.cube_angle) - AGENT_RADIUS
@@ -238,15 +242,82 @@ class OracleScorer:
                 eps = self.denoiser(x.detach(), k, cond)
         return (x - (1.0 - abar).sqrt() * eps.to(x.dtype)) / abar.sqrt()
 
+    @property
+    def linear_gradient(self) -> bool:
+        """Whether d(path)/d(x) is the constant linear map of :func:`path_jacobian`.
+
+        True with the straight-through clip (its backward is the unclamped PD law's) and a
+        chunk whose derivative in x is a per-row constant ("direct", or "x0_hat" with eps
+        detached). Then :meth:`__call__` simulates without autograd and chains the
+        distances' gradient along the path through that map: the same gradient as
+        differentiating through the 10 * n_action_steps substeps, computed ~10x faster.
+        """
+        cfg = self.config
+        return cfg.clip == "straight_through" and not (cfg.chunk == "x0_hat" and cfg.eps_grad)
+
     def __call__(self, x: Tensor, k: Tensor, cond: Any) -> Scores:
         if x.shape[0] != self.agent_pos.shape[0]:
             raise ValueError(f"x has {x.shape[0]} rows, the scenes {self.agent_pos.shape[0]}")
+        if self.linear_gradient:
+            return self._linear_call(x, k, cond)
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
             values = self.distances(self.clean_estimate(x, k, cond))
             grads = batched_gradients(values, x)
         values, grads = values.detach().to(x.dtype), grads.detach().to(x.dtype)
         return Scores(d_pos=values[:, 0], f=grads[:, 0], dist=values[:, 1:], dist_grad=grads[:, 1:])
+
+    def _linear_call(self, x: Tensor, k: Tensor, cond: Any) -> Scores:
+        b, t, da = x.shape
+        n = self.n_action_steps
+        with torch.no_grad():
+            chunk = self.clean_estimate(x.detach(), k, cond)
+            p = self.path(chunk)
+        with torch.enable_grad():
+            p = p.requires_grad_(True)
+            values = self.path_distances(p)
+            grad_p = batched_gradients(values, p).reshape(b, -1, p.shape[1], 2)  # (B, C, N, 2)
+        jac = path_jacobian(n, dtype=F64, device=x.device)  # (N, n)
+        grad_a = torch.einsum("bcnd,nt->bctd", grad_p, jac).to(x.dtype)  # d / d chunk
+        if self.config.chunk == "x0_hat":  # d x0_hat / d x = 1 / sqrt(abar_k), as autograd has it
+            assert self.alphas_cumprod is not None
+            abar = self.alphas_cumprod.to(x.device, x.dtype)[k.long()]
+            grad_a = grad_a / abar.sqrt()[:, None, None, None]
+        grads = x.new_zeros((b, grad_a.shape[1], t, da))
+        grads[:, :, :n] = grad_a
+        values, grads = values.detach().to(x.dtype), grads.reshape(b, -1, t * da)
+        return Scores(d_pos=values[:, 0], f=grads[:, 0], dist=values[:, 1:], dist_grad=grads[:, 1:])
+
+
+_JACOBIANS: dict[tuple[int, torch.dtype, str], Tensor] = {}
+
+
+def path_jacobian(
+    n_actions: int, dtype: torch.dtype = F64, device: torch.device | str = "cpu"
+) -> Tensor:
+    """d(position after substep i) / d(action t) of the unclamped PD law, (N, n_actions).
+
+    N = n_actions * SUBSTEPS. Both axes obey the same scalar law and do not interact, so
+    one scalar per (substep, action) holds for x and y alike. It is the backward of
+    :func:`simulate_path` with the straight-through clip, whatever the state: the
+    straight-through clamps pass gradients as the identity, and the rest is linear.
+    Computed once per (n_actions, dtype, device), by simulating unit target impulses.
+    """
+    key = (int(n_actions), dtype, str(device))
+    if key not in _JACOBIANS:
+        eye = torch.eye(n_actions, dtype=dtype, device=device)
+        target = eye * (0.5 * WORLD)  # row t: action t moved by 1 ([-1, 1] units -> px)
+        pos = torch.zeros(n_actions, dtype=dtype, device=device)
+        vel = torch.zeros_like(pos)
+        out = []
+        for step in range(n_actions):
+            for _ in range(SUBSTEPS):
+                acc = KP * (target[:, step] - pos) - KD * vel
+                vel = vel + acc * DT
+                pos = pos + vel * DT
+                out.append(pos)
+        _JACOBIANS[key] = torch.stack(out, dim=0)  # (N, n_actions)
+    return _JACOBIANS[key]
 
 
 def _stack(full_states: Sequence[dict], key: str) -> Tensor:
