@@ -13,7 +13,7 @@ import torch
 from ldmg.cubes.evaluation.rollout import EvalSettings, run_cell
 from ldmg.cubes.layouts import LAYOUTS
 from ldmg.cubes.oracle import OracleScorerFactory
-from ldmg.cubes.sensitivity import angles, cells, scale, sweep
+from ldmg.cubes.sensitivity import angles, cells, oracle_table, scale, sweep
 from ldmg.models.classifier import ClassifierConfig, NoisyChunkClassifier
 from ldmg.models.policy import DiffusionPolicy, PolicyConfig
 
@@ -278,3 +278,34 @@ def test_scale_command_runs_both_stages(patched, tmp_path):
         f"test__oracle__ldmg__s{cells.number_slug(best)}__diagonal",
     }
     assert "Each rule at its own best scale" in (tmp_path / "table.md").read_text()
+
+
+def test_oracle_table_records_geometry_and_resumes(patched, tmp_path):
+    args = ["--out", str(tmp_path), "--layouts", "diagonal,wall_of_three"]
+    args += ["--methods", "none,additive,ldmg", "--runs", "2", "--horizon", "6"]
+    args += ["--substeps", "1", "--no-progress"]
+    cmd = oracle_table.parse(args)
+    assert oracle_table.main(cmd) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    by = {(c["layout"], c["method"]): c for c in res["cells"]}
+    assert set(by) == {(lay, m) for lay in ("diagonal", "wall_of_three") for m in cmd.method_list}
+    assert by[("diagonal", "none")]["diagnostics"] is None  # no scorer, no geometry
+    for lay in ("diagonal", "wall_of_three"):
+        for m in ("additive", "ldmg"):
+            d = by[(lay, m)]["diagnostics"]
+            assert by[(lay, m)]["scorer"]["kind"] == "oracle"
+            assert d["rows"] > 0 and len(d["cos_f_n_nearest_q"]) == 5
+            assert -1.0 <= d["cos_f_n_nearest_q"][2] <= 1.0
+            assert 0.0 <= d["toward_nearest_share"] <= 1.0
+    table = (tmp_path / "table.md").read_text()
+    assert "**wall_of_three**" in table and "(target)" in table and "(avoid)" in table
+    assert table.count("| LDMG |") == 2
+    stamp = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")}
+    assert len(stamp) == 6
+    assert oracle_table.main(cmd) == 0  # finished cells are kept, not rerun
+    assert stamp == {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")}
+
+
+def test_oracle_table_refuses_dng(capsys):
+    assert oracle_table.run(["--methods", "dng"]) == 2
+    assert "posterior" in capsys.readouterr().err

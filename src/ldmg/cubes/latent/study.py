@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import tyro
 
+from ldmg.cubes.evaluation.geometry import HIST_BINS, format_geometry, summarize_diagnostics
 from ldmg.cubes.evaluation.models import load_models
 from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell, spec_models
 from ldmg.harness.cells import Cell, parse_shard, run_cells
@@ -50,7 +51,6 @@ SIGMA = 0.1  # the latent scorer's default (see docs/latent.md)
 SWEEP_MODE = "image_endpoint"  # the paper's own formulation
 SWEEP_SIGMAS = (0.03, 0.3, 1.0)  # with SIGMA itself from the main part
 SWEEP_METHODS = ("positive", "additive", "perp_neg", "ldmg")
-HIST_BINS = 40  # over cos in [-1, 1]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,46 +103,6 @@ def study_cells(
                     if m in methods
                 ]
     return cells
-
-
-def summarize_diagnostics(diag: dict[str, np.ndarray] | None) -> dict[str, Any] | None:
-    """Per-call diagnostics of a cell -> a small JSON summary.
-
-    Rows are (denoiser call, sample) pairs. The nearest obstacle of a row is the one with the
-    smallest d_j; ``cos_f_n_nearest`` is cos(f, n_j) for it, where n_j = grad d_j / |grad d_j|
-    points away from obstacle j, so a negative cosine means f pushes toward that obstacle.
-    """
-    if not diag:
-        return None
-    dist, cos_fn = np.asarray(diag["dist"]), np.asarray(diag["cos_f_n"])
-    near = np.argmin(dist, axis=1)
-    c = cos_fn[np.arange(len(near)), near]
-    cff = np.asarray(diag["cos_f_fneg"])
-    ratio = np.asarray(diag["fneg_norm"]) / np.maximum(np.asarray(diag["f_norm"]), 1e-30)
-    edges = np.linspace(-1.0, 1.0, HIST_BINS + 1)
-
-    def hist(v: np.ndarray) -> list[int]:
-        v = v[np.isfinite(v)]
-        return np.histogram(np.clip(v, -1, 1), bins=edges)[0].astype(int).tolist()
-
-    def q(v: np.ndarray) -> list[float]:
-        v = v[np.isfinite(v)]
-        return (
-            [round(float(x), 4) for x in np.percentile(v, [10, 25, 50, 75, 90])] if v.size else []
-        )
-
-    fin = np.isfinite(c)
-    return {
-        "rows": len(c),
-        "hist_edges": [-1.0, 1.0, HIST_BINS],
-        "cos_f_n_nearest_hist": hist(c),
-        "cos_f_n_nearest_q": q(c),
-        "toward_nearest_share": float((c[fin] < 0).mean()) if fin.any() else None,
-        "cos_f_fneg_hist": hist(cff),
-        "cos_f_fneg_q": q(cff),
-        "opposed_share": float((cff[np.isfinite(cff)] < -0.5).mean()) if cff.size else None,
-        "fneg_over_f_q": q(ratio),
-    }
 
 
 def _factory(mode: str, sigma: float, cache: dict) -> Any:
@@ -201,16 +161,6 @@ def _fmt(c: dict | None, outcome: str = "blue") -> str:
     return f"{pct(c['rates'][outcome])} [{lo:.0f}, {hi:.0f}]"
 
 
-def _median_cos(c: dict | None) -> str:
-    if c is None or not c.get("diagnostics"):
-        return "–"
-    d = c["diagnostics"]
-    return (
-        f"{d['cos_f_n_nearest_q'][2]:+.2f} / {100 * d['toward_nearest_share']:.0f}% / "
-        f"{100 * d['opposed_share']:.0f}%"
-    )
-
-
 def study_tables(cells: list[dict], runs: int) -> str:
     """The main table (mode x method: Blue% [CI] per layout, and the median cos(f, n_near)
     with the share of calls where f points toward the nearest obstacle) and the sigma sweep."""
@@ -246,7 +196,7 @@ def study_tables(cells: list[dict], runs: int) -> str:
             if not any(row):
                 continue
             vals = [_fmt(c) for c in row] + [_fmt(c, "red") for c in row]
-            vals += [_median_cos(c) for c in row]
+            vals += [format_geometry(c.get("diagnostics") if c else None) for c in row]
             lines.append(f"| {mode} | {METHOD_LABELS[m]} | " + " | ".join(vals) + " |")
     out = [
         f"All methods, {runs} runs per cell, paper settings (s = 1, rho = 0.5, M = 4 same-k "

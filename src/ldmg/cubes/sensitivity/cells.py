@@ -7,7 +7,8 @@ JSON-able spec (what a Ray worker receives)::
      "settings": {...EvalSettings fields...},
      "scorer": {"kind": "oracle", "oracle": {...OracleConfig fields...}},
      "perturb": {"angle_deg": 20.0, "dist_log_sigma": 0.0, "seed": 123},   # optional
-     "policy": null, "classifier": null}                                    # checkpoints
+     "policy": null, "classifier": null,                                    # checkpoints
+     "diagnostics": true}                                                   # optional
 
 Scorer kinds: ``classifier`` (the shipped noisy-chunk classifier, Table I's scorer),
 ``state`` and ``image`` (phi and the endpoint h_theta of that encoder, the latent scorer of
@@ -16,7 +17,9 @@ frames per outcome built with seed 0) and ``oracle`` (:mod:`ldmg.cubes.oracle`).
 ``perturb`` the scorer is wrapped in :class:`ldmg.perturb.PerturbedScorer`, one generator per
 cell seeded from ``perturb["seed"]`` and drawn from in the order of the scorer's calls, so a
 cell is reproducible; ``angle_deg = 0`` and ``dist_log_sigma = 0`` return the base scorer's
-scores exactly. Models are loaded once per process.
+scores exactly. With ``diagnostics`` the cell also records the geometry summary of
+:func:`ldmg.cubes.evaluation.geometry.summarize_diagnostics` (not for ``none``, which calls
+no scorer). Models are loaded once per process.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ldmg.cubes.evaluation.geometry import summarize_diagnostics
 from ldmg.cubes.evaluation.rollout import EvalSettings, make_scorer, run_cell
 from ldmg.cubes.latent.io import load_latent_models
 from ldmg.cubes.latent.scorer import LatentScorerFactory
@@ -185,11 +189,15 @@ def run_study_cell(spec: dict[str, Any]) -> dict[str, Any]:
         spec["seed"],
         settings,
         progress=False,
+        collect_diagnostics=bool(spec.get("diagnostics")) and spec["method"] != "none",
         scorer_factory=factory,
     )
     info = factory.info if factory is not None else {"kind": "classifier"}
     cpu = round(time.process_time() - cpu0, 3)
-    return {**res.to_dict(), "scale": settings.scale, "scorer": info, "cpu_s": cpu, "spec": spec}
+    out = {**res.to_dict(), "scale": settings.scale, "scorer": info, "cpu_s": cpu, "spec": spec}
+    if spec.get("diagnostics"):
+        out["diagnostics"] = summarize_diagnostics(res.diagnostics)
+    return out
 
 
 def same_spec(done: dict, cell: Any) -> bool:
