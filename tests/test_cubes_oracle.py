@@ -318,3 +318,39 @@ def test_factory_in_run_cell():
         OracleScorerFactory(None)
     with pytest.raises(ValueError, match="n_action_steps"):
         OracleScorerFactory(None, OracleConfig(chunk="direct"))
+
+
+@pytest.mark.parametrize("strategy", ["rule", "itps"])
+def test_the_samplers_eps_replaces_the_oracles_own_denoiser_call(strategy):
+    """x0_hat with eps detached reads the eps the sampler has just computed at the same
+    (x, k, cond): the same samples, bit for bit, with half the denoiser calls."""
+    policy = _tiny_policy()
+    states, obs = _start_states("diagonal", 3)
+    scorer = OracleScorerFactory(policy)("diagonal", states)
+    assert scorer.takes_eps
+    calls = []
+    plain = policy.denoise
+
+    def counted(x, k, cond):
+        calls.append(1)
+        return plain(x, k, cond)
+
+    policy.denoise = counted  # the sampler's model and the oracle's denoiser
+    scorer.denoiser = counted
+    schedule = NoiseScheduleConfig(num_inference_steps=3)
+    sampler = GuidedDDIMSampler(schedule, GuidanceConfig(rule="ldmg", strategy=strategy))
+    shared = policy.predict_action(obs, sampler, scorer, torch.Generator().manual_seed(0))
+    n_shared = len(calls)
+    calls.clear()
+
+    class OwnCall:  # the same scorer, without takes_eps: it calls the denoiser itself
+        def __call__(self, x, k, cond):
+            return scorer(x, k, cond)
+
+    own = policy.predict_action(obs, sampler, OwnCall(), torch.Generator().manual_seed(0))
+    assert torch.equal(shared["action_pred"], own["action_pred"])
+    assert n_shared == shared["denoiser_calls"]  # no call beyond the sampler's own
+    if strategy == "rule":  # every call is scored: the oracle's own calls double them
+        assert len(calls) == 2 * n_shared
+    else:  # itps scores only its MCMC steps
+        assert n_shared < len(calls) < 2 * n_shared

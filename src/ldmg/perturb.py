@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ldmg.scorers import Scorer, Scores
+from ldmg.scorers import Scorer, Scores, score
 
 
 def _unit(v: Tensor) -> tuple[Tensor, Tensor]:
@@ -71,8 +71,13 @@ class PerturbedScorer:
         self.dist_log_sigma = float(dist_log_sigma)
         self.generator = generator
 
-    def __call__(self, x: Tensor, k: Tensor, cond: Any) -> Scores:
-        s = self.base(x, k, cond)
+    @property
+    def takes_eps(self) -> bool:
+        """Whether the base scorer reads the sampler's eps (passed through)."""
+        return bool(getattr(self.base, "takes_eps", False))
+
+    def __call__(self, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None = None) -> Scores:
+        s = score(self.base, x, k, cond, eps)
         dist_grad = s.dist_grad
         if self.angle_deg > 0:
             dist_grad = rotate_normals(dist_grad, self.angle_deg, self.generator)

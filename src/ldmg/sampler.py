@@ -51,7 +51,7 @@ from torch import Tensor
 
 from ldmg.guidance import apply_rule, cosine, negative_flow, objective, rule_names
 from ldmg.schedule import NoiseScheduleConfig
-from ldmg.scorers import Scorer, Scores
+from ldmg.scorers import Scorer, Scores, score
 
 Denoiser = Callable[[Tensor, Tensor, Any], Tensor]
 STRATEGIES = ("rule", "best_of_n", "itps")
@@ -316,7 +316,7 @@ class GuidedDDIMSampler:
                 for i in range(cfg.mcmc_steps):
                     with torch.no_grad():
                         eps = model(x, k_batch, cond)
-                    s = scorer(x, k_batch, cond)
+                    s = score(scorer, x, k_batch, cond, eps)
                     g = self.guidance_direction(s)
                     eps_hat = guided_eps(eps, g, cfg.scale, ab)
                     if return_diagnostics:
@@ -342,7 +342,7 @@ class GuidedDDIMSampler:
                 eps_hat, g, s = eps, None, None
                 if rule_guided:
                     assert scorer is not None
-                    s = scorer(x, k_batch, cond)
+                    s = score(scorer, x, k_batch, cond, eps)
                     scored += 1
                     g = self.guidance_direction(s)
                     eps_hat = guided_eps(eps, g, cfg.scale, ab)

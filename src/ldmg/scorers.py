@@ -37,7 +37,23 @@ class Scores:
 
 
 class Scorer(Protocol):
+    """``scorer(x, k, cond) -> Scores`` for a noisy chunk x (B, T, Da) at levels k (B,).
+
+    A scorer that reads the denoiser's prediction at x (e.g. to score the clean-chunk
+    estimate x0_hat) may set ``takes_eps = True``: the sampler then calls it as
+    ``scorer(x, k, cond, eps=eps)`` with the eps (B, T, Da) it has just computed at the same
+    x, k and cond, which saves the scorer a denoiser call (see :func:`score`).
+    """
+
     def __call__(self, x: Tensor, k: Tensor, cond: Any) -> Scores: ...
+
+
+def score(scorer: Scorer, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None = None) -> Scores:
+    """``scorer(x, k, cond)``, handing over ``eps`` (the denoiser's output at x, k, cond,
+    computed without grad) to a scorer that declares ``takes_eps``."""
+    if eps is not None and getattr(scorer, "takes_eps", False):
+        return scorer(x, k, cond, eps=eps)  # type: ignore[call-arg]
+    return scorer(x, k, cond)
 
 
 def batched_gradients(outputs: Tensor, x: Tensor) -> Tensor:

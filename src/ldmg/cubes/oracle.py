@@ -229,17 +229,22 @@ class OracleScorer:
         d_obs = -torch.logsumexp(-cost[..., 1:], dim=1)
         return torch.cat([d_pos[:, None], d_obs], dim=1)
 
-    def clean_estimate(self, x: Tensor, k: Tensor, cond: Any) -> Tensor:
-        """The chunk the oracle simulates for noisy x (B, T, Da) at levels k (B,)."""
+    def clean_estimate(self, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None = None) -> Tensor:
+        """The chunk the oracle simulates for noisy x (B, T, Da) at levels k (B,).
+
+        ``eps`` (B, T, Da), the denoiser's output at (x, k, cond) if the caller has it, is
+        used instead of a second denoiser call when eps is detached."""
         if self.config.chunk == "direct":
             return x
         assert self.denoiser is not None and self.alphas_cumprod is not None
         abar = self.alphas_cumprod.to(x.device, x.dtype)[k.long()][:, None, None]
         if self.config.eps_grad:
             eps = self.denoiser(x, k, cond)
-        else:
+        elif eps is None:
             with torch.no_grad():
                 eps = self.denoiser(x.detach(), k, cond)
+        else:
+            eps = eps.detach()
         return (x - (1.0 - abar).sqrt() * eps.to(x.dtype)) / abar.sqrt()
 
     @property
@@ -255,23 +260,30 @@ class OracleScorer:
         cfg = self.config
         return cfg.clip == "straight_through" and not (cfg.chunk == "x0_hat" and cfg.eps_grad)
 
-    def __call__(self, x: Tensor, k: Tensor, cond: Any) -> Scores:
+    @property
+    def takes_eps(self) -> bool:
+        """The sampler's eps replaces the oracle's own denoiser call (x0_hat, eps detached)."""
+        return self.config.chunk == "x0_hat" and not self.config.eps_grad
+
+    def __call__(self, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None = None) -> Scores:
         if x.shape[0] != self.agent_pos.shape[0]:
             raise ValueError(f"x has {x.shape[0]} rows, the scenes {self.agent_pos.shape[0]}")
+        if eps is not None and tuple(eps.shape) != tuple(x.shape):
+            raise ValueError(f"eps must have x's shape {tuple(x.shape)}, got {tuple(eps.shape)}")
         if self.linear_gradient:
-            return self._linear_call(x, k, cond)
+            return self._linear_call(x, k, cond, eps)
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
-            values = self.distances(self.clean_estimate(x, k, cond))
+            values = self.distances(self.clean_estimate(x, k, cond, eps))
             grads = batched_gradients(values, x)
         values, grads = values.detach().to(x.dtype), grads.detach().to(x.dtype)
         return Scores(d_pos=values[:, 0], f=grads[:, 0], dist=values[:, 1:], dist_grad=grads[:, 1:])
 
-    def _linear_call(self, x: Tensor, k: Tensor, cond: Any) -> Scores:
+    def _linear_call(self, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None) -> Scores:
         b, t, da = x.shape
         n = self.n_action_steps
         with torch.no_grad():
-            chunk = self.clean_estimate(x.detach(), k, cond)
+            chunk = self.clean_estimate(x.detach(), k, cond, eps)
             p = self.path(chunk)
         with torch.enable_grad():
             p = p.requires_grad_(True)
