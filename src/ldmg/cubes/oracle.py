@@ -43,6 +43,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -140,6 +141,33 @@ def simulate_path(
     return torch.stack(out, dim=1)
 
 
+def simulate_path_values(agent_pos: Tensor, agent_vel: Tensor, actions: Tensor) -> Tensor:
+    """:func:`simulate_path`'s values with the straight-through clip, without autograd.
+
+    The same float64 operations in the same order, in numpy (whose elementwise arithmetic
+    is IEEE-exact like torch's, so the positions are equal bit for bit, tested), which
+    costs a fraction of torch's per-operation overhead at these sizes. Shapes as in
+    :func:`simulate_path`; returns a float64 tensor on ``actions``' device.
+    """
+    a = actions.detach().to(F64).cpu().numpy()
+    a = a + (np.clip(a, -1.0, 1.0) - a)  # the straight-through clip's forward value
+    targets = 0.5 * (a + 1.0) * WORLD  # action_to_px
+    pos = agent_pos.detach().to(F64).cpu().numpy()
+    vel = agent_vel.detach().to(F64).cpu().numpy()
+    out = np.empty((a.shape[0], a.shape[1] * SUBSTEPS, 2))
+    i = 0
+    for t in range(a.shape[1]):
+        target = targets[:, t]
+        for _ in range(SUBSTEPS):
+            acc = KP * (target - pos) - KD * vel
+            acc = acc + (np.clip(acc, -ACC_LIMIT, ACC_LIMIT) - acc)
+            vel = vel + acc * DT
+            pos = pos + vel * DT
+            out[:, i] = pos
+            i += 1
+    return torch.from_numpy(out).to(actions.device)
+
+
 def square_sdf(
     points: Tensor, centre: Tensor, angle: Tensor, half: float = CUBE_SIZE / 2
 ) -> Tensor:
@@ -229,6 +257,29 @@ class OracleScorer:
         d_obs = -torch.logsumexp(-cost[..., 1:], dim=1)
         return torch.cat([d_pos[:, None], d_obs], dim=1)
 
+    def path_distance_gradients(self, p: Tensor) -> Tensor:
+        """d(d+, d_1 ... d_J) / d p, (B, 1 + J, N, 2), for a path p (B, N, 2), in one backward.
+
+        Output c reads only cube c's distance, so giving each output its own copy of the
+        path separates their gradients: one ordinary backward of the sum replaces C
+        vmapped ones (the same elementwise chain per output, several times faster)."""
+        b, n = p.shape[:2]
+        c = self.cube_pos.shape[1]
+        with torch.enable_grad():
+            rep = p.detach()[:, None].expand(b, c, n, 2).contiguous().requires_grad_(True)
+            pts = rep[:, :, -1:] if self.config.variant == "endpoint" else rep
+            m = pts.shape[2]
+            sdf = square_sdf(
+                pts.reshape(b * c, m, 2),
+                self.cube_pos.reshape(b * c, 1, 2),
+                self.cube_angle.reshape(b * c, 1),
+            ).reshape(b, c, m)
+            cost = (sdf - AGENT_RADIUS) / self.config.temperature
+            d_pos = torch.logsumexp(-cost[:, 0], dim=1)
+            d_obs = -torch.logsumexp(-cost[:, 1:], dim=2)
+            (grad,) = torch.autograd.grad(d_pos.sum() + d_obs.sum(), rep)
+        return grad
+
     def clean_estimate(self, x: Tensor, k: Tensor, cond: Any, eps: Tensor | None = None) -> Tensor:
         """The chunk the oracle simulates for noisy x (B, T, Da) at levels k (B,).
 
@@ -284,11 +335,13 @@ class OracleScorer:
         n = self.n_action_steps
         with torch.no_grad():
             chunk = self.clean_estimate(x.detach(), k, cond, eps)
-            p = self.path(chunk)
-        with torch.enable_grad():
-            p = p.requires_grad_(True)
-            values = self.path_distances(p)
-            grad_p = batched_gradients(values, p).reshape(b, -1, p.shape[1], 2)  # (B, C, N, 2)
+            if chunk.shape[1] < n:
+                raise ValueError(
+                    f"the chunk has {chunk.shape[1]} steps, fewer than n_action_steps {n}"
+                )
+            p = simulate_path_values(self.agent_pos, self.agent_vel, chunk[:, :n])
+            values = self.path_distances(p)  # (B, C)
+        grad_p = self.path_distance_gradients(p)  # (B, C, N, 2)
         jac = path_jacobian(n, dtype=F64, device=x.device)  # (N, n)
         grad_a = torch.einsum("bcnd,nt->bctd", grad_p, jac).to(x.dtype)  # d / d chunk
         if self.config.chunk == "x0_hat":  # d x0_hat / d x = 1 / sqrt(abar_k), as autograd has it
