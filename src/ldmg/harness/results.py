@@ -30,6 +30,9 @@ METHOD_LABELS = {
     "perp_neg": "Perp-Neg",
     "ldmg": "LDMG",
     "ldmg_inflow": "LDMG (inflow only)",
+    "dng": "DNG",
+    "itps": "ITPS",
+    "best_of_n": "Best-of-N",
 }
 
 
