@@ -233,14 +233,18 @@ class OracleScorer:
         self.denoiser = denoiser
         self.alphas_cumprod = alphas_cumprod
 
-    def path(self, chunk: Tensor) -> Tensor:
-        """Agent positions (B, n_action_steps * SUBSTEPS, 2) for a clean chunk (B, T, 2)."""
+    def executed(self, chunk: Tensor) -> Tensor:
+        """The executed part (B, n_action_steps, 2) of a chunk (B, T, 2); T must cover it."""
         if chunk.shape[1] < self.n_action_steps:
             raise ValueError(
                 f"the chunk has {chunk.shape[1]} steps, fewer than n_action_steps "
                 f"{self.n_action_steps}"
             )
-        actions = chunk[:, : self.n_action_steps].to(F64)
+        return chunk[:, : self.n_action_steps]
+
+    def path(self, chunk: Tensor) -> Tensor:
+        """Agent positions (B, n_action_steps * SUBSTEPS, 2) for a clean chunk (B, T, 2)."""
+        actions = self.executed(chunk).to(F64)
         return simulate_path(self.agent_pos, self.agent_vel, actions, self.config.clip)
 
     def distances(self, chunk: Tensor) -> Tensor:
@@ -335,11 +339,7 @@ class OracleScorer:
         n = self.n_action_steps
         with torch.no_grad():
             chunk = self.clean_estimate(x.detach(), k, cond, eps)
-            if chunk.shape[1] < n:
-                raise ValueError(
-                    f"the chunk has {chunk.shape[1]} steps, fewer than n_action_steps {n}"
-                )
-            p = simulate_path_values(self.agent_pos, self.agent_vel, chunk[:, :n])
+            p = simulate_path_values(self.agent_pos, self.agent_vel, self.executed(chunk))
             values = self.path_distances(p)  # (B, C)
         grad_p = self.path_distance_gradients(p)  # (B, C, N, 2)
         jac = path_jacobian(n, dtype=F64, device=x.device)  # (N, n)

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from ldmg.cubes.evaluation.geometry import summarize_diagnostics
-from ldmg.cubes.evaluation.rollout import EvalSettings, make_scorer, run_cell
+from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, make_scorer, run_cell
 from ldmg.cubes.latent.io import load_latent_models
 from ldmg.cubes.latent.scorer import LatentScorerFactory
 from ldmg.cubes.layouts import Layout, get_layout
@@ -54,6 +54,7 @@ from ldmg.scorers import Scorer
 SCORER_KINDS = ("classifier", "state", "image", "oracle")
 LATENT_SIGMA = 0.1  # ldmg eval's latent default (docs/latent.md)
 NO_GEOMETRY = ("none", "positive")  # methods that never read d_j or grad d_j
+ORACLE_METHODS = tuple(m for m in METHODS if m != "dng")  # dng needs a posterior
 
 
 def scorer_spec(kind: str, oracle: OracleConfig | None = None) -> dict[str, Any]:
@@ -248,6 +249,14 @@ def parse_names(text: str, field: str, allowed: tuple[str, ...]) -> tuple[str, .
     if len(set(names)) != len(names):
         raise ValueError(f"{field} lists a name twice: {text!r}")
     return names
+
+
+def parse_oracle_methods(text: str, field: str = "methods") -> tuple[str, ...]:
+    """``parse_names`` over the methods an oracle-scored cell can run: all but ``dng``,
+    which reads a posterior the oracle has not (refused with that reason)."""
+    if "dng" in [m.strip() for m in text.split(",")]:
+        raise ValueError(f"{field}: dng reads the scorer's posterior, which the oracle has not")
+    return parse_names(text, field, ORACLE_METHODS)
 
 
 @contextlib.contextmanager

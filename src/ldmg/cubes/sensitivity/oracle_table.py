@@ -29,12 +29,12 @@ import tyro
 
 from ldmg.cubes.evaluation.cli_eval import OracleOptions
 from ldmg.cubes.evaluation.geometry import format_geometry
-from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings
+from ldmg.cubes.evaluation.rollout import EvalSettings
 from ldmg.cubes.layouts import get_layout
 from ldmg.cubes.sensitivity.cells import (
     cell_line,
     executor_for,
-    parse_names,
+    parse_oracle_methods,
     run_study_cell,
     same_spec,
     scorer_spec,
@@ -46,7 +46,6 @@ from ldmg.harness.results import environment_info, method_label, write_results
 from ldmg.harness.stats import pct
 
 PROG = "python -m ldmg.cubes.sensitivity.oracle_table"
-TABLE_METHODS = tuple(m for m in METHODS if m != "dng")  # dng needs a posterior
 DEFAULT_LAYOUTS = "cube_blockade,diagonal,obstacle_on_line,two_in_a_row,wall_of_three"
 OUTCOMES = ("blue", "red", "green", "yellow", "none")
 
@@ -100,9 +99,7 @@ class OracleTableCommand:
 
     @property
     def method_list(self) -> tuple[str, ...]:
-        if "dng" in [m.strip() for m in self.methods.split(",")]:
-            raise ValueError("methods: dng reads the scorer's posterior, which the oracle has not")
-        return parse_names(self.methods, "methods", TABLE_METHODS)
+        return parse_oracle_methods(self.methods)
 
     @property
     def layout_list(self) -> list[str]:

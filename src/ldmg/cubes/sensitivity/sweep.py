@@ -36,7 +36,7 @@ from typing import Annotated, Literal
 import tyro
 
 from ldmg.cubes.evaluation.cli_eval import OracleOptions
-from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings
+from ldmg.cubes.evaluation.rollout import EvalSettings
 from ldmg.cubes.figures.common import save_figure
 from ldmg.cubes.figures.sensitivity import perturbation_of, plot_sensitivity
 from ldmg.cubes.layouts import get_layout
@@ -46,8 +46,8 @@ from ldmg.cubes.sensitivity.cells import (
     cell_line,
     executor_for,
     number_slug,
-    parse_names,
     parse_numbers,
+    parse_oracle_methods,
     perturb_seed,
     run_study_cell,
     same_spec,
@@ -60,7 +60,6 @@ from ldmg.harness.results import environment_info, method_label, write_results
 from ldmg.harness.stats import pct
 
 PROG = "python -m ldmg.cubes.sensitivity.sweep"
-SWEEP_METHODS = tuple(m for m in METHODS if m != "dng")  # dng needs a posterior
 
 
 @dataclass(frozen=True)
@@ -125,9 +124,7 @@ class SweepCommand:
 
     @property
     def method_list(self) -> tuple[str, ...]:
-        if "dng" in [m.strip() for m in self.methods.split(",")]:
-            raise ValueError("methods: dng reads the scorer's posterior, which the oracle has not")
-        return parse_names(self.methods, "methods", SWEEP_METHODS)
+        return parse_oracle_methods(self.methods)
 
     @property
     def angle_list(self) -> tuple[float, ...]:
