@@ -19,6 +19,7 @@ import os
 from typing import Any
 
 import numpy as np
+import torch
 
 from ldmg.cubes.constants import WORLD
 from ldmg.training.data import Split, jsonable
@@ -239,6 +240,23 @@ class CubeWindows:
             "obs_index": obs_index,
             "full_state": ds.full_state(g),
         }
+
+
+def permute_cube_slots(
+    batch: dict[str, torch.Tensor], generator: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """The batch with each window's four cube slots of ``obs`` (B, To, 10: agent xy, then
+    four cube xy) permuted at random, one permutation per window over all its To frames.
+    Everything else (the actions) is unchanged: an unconditioned policy's demos hold one
+    demo per cube and layout, so their distribution does not depend on the colours."""
+    obs = batch["obs"]
+    if obs.ndim != 3 or obs.shape[-1] != 10:
+        raise ValueError(f"obs: expected (B, To, 10), got {tuple(obs.shape)}")
+    b, t = obs.shape[:2]
+    perm = torch.argsort(torch.rand(b, 4, generator=generator), dim=1)  # (B, 4)
+    cubes = obs[..., 2:].reshape(b, t, 4, 2)
+    cubes = torch.gather(cubes, 2, perm[:, None, :, None].expand(b, t, 4, 2))
+    return {**batch, "obs": torch.cat([obs[..., :2], cubes.reshape(b, t, 8)], dim=-1)}
 
 
 def split_by_layout(

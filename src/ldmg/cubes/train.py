@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ldmg.cubes.data import load_split
+from ldmg.cubes.data import load_split, permute_cube_slots
 from ldmg.models.classifier import NoisyChunkClassifier
 from ldmg.training.config import TrainClassifierConfig, TrainPolicyConfig
 from ldmg.training.data import Split, obs_range
@@ -59,7 +59,9 @@ def train_policy(cfg: TrainPolicyConfig, split: Split | None = None) -> dict[str
     """Train the base policy; returns the run summary. ``split`` overrides ``cfg.data``."""
     with torch_threads(cfg.num_threads):
         split = _split(cfg, cfg.policy, cfg.policy.obs_horizon, split)
-        return Trainer(cfg, policy_task(cfg, split), split.train, split.info).run()
+        augment = permute_cube_slots if cfg.permute_cubes else None
+        task = policy_task(cfg, split, augment)
+        return Trainer(cfg, task, split.train, split.info).run()
 
 
 def train_classifier(cfg: TrainClassifierConfig, split: Split | None = None) -> dict[str, Any]:

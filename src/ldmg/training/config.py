@@ -109,12 +109,21 @@ class TrainPolicyConfig(TrainCommon):
     out: str = "runs/policy"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     val_windows: int = 4096
+    permute_cubes: bool = False
+    """CubeTouch state policies: permute the four cubes' slots of each training window's
+    observation at random (the demos are colour-symmetric: one per cube and layout)"""
 
     def __post_init__(self) -> None:
         self._validate_common()
         if not isinstance(self.policy, PolicyConfig):
             raise ValueError(f"policy must be a PolicyConfig, got {self.policy!r}")
         check_int("val_windows", self.val_windows, 1)
+        check_choice("permute_cubes", self.permute_cubes, (True, False))
+        if self.permute_cubes and (self.policy.obs_type, self.policy.obs_dim) != ("state", 10):
+            raise ValueError(
+                "permute_cubes needs the CubeTouch state observation (obs_type 'state', "
+                f"obs_dim 10), got {self.policy.obs_type!r} / {self.policy.obs_dim}"
+            )
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainPolicyConfig:

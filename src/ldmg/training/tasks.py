@@ -4,7 +4,7 @@ windows and calls :func:`train_policy_on`."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -16,7 +16,10 @@ from ldmg.training.config import TrainPolicyConfig
 from ldmg.training.data import Split, fixed_indices, obs_range, to_batch
 from ldmg.training.loop import Task, Trainer
 
-__all__ = ["VAL_SEED", "policy_task", "torch_threads", "train_policy_on", "val_batch"]
+__all__ = ["VAL_SEED", "Augment", "policy_task", "torch_threads", "train_policy_on", "val_batch"]
+
+# A training-batch transform: (batch, the loop's torch generator) -> batch.
+Augment = Callable[[dict[str, torch.Tensor], torch.Generator], dict[str, torch.Tensor]]
 
 # Seed of the fixed validation draws (independent of the training seed, so runs with
 # different seeds are scored on the same windows and noise).
@@ -28,15 +31,19 @@ def val_batch(split: Split, count: int) -> dict[str, torch.Tensor]:
     return to_batch(split.val.gather(fixed_indices(len(split.val), count, VAL_SEED)))
 
 
-def policy_task(cfg: TrainPolicyConfig, split: Split) -> Task:
+def policy_task(cfg: TrainPolicyConfig, split: Split, augment: Augment | None = None) -> Task:
     """The base policy's task: the denoising loss; the observation normaliser is fitted on
-    the training windows; the kept model is the latest (EMA) one."""
+    the training windows; the kept model is the latest (EMA) one. ``augment(batch, gen)``,
+    if given, transforms each training batch (not the validation one) with the loop's
+    generator."""
     torch.manual_seed(cfg.seed)
     model = DiffusionPolicy(cfg.policy)
     model.obs_normalizer.fit(obs_range(split.train))
     val = val_batch(split, cfg.val_windows)
 
     def step_loss(m: nn.Module, batch: dict, gen: torch.Generator):
+        if augment is not None:
+            batch = augment(batch, gen)
         return m.compute_loss(batch, gen), {}
 
     @torch.no_grad()
