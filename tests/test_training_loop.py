@@ -226,3 +226,54 @@ def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
         ).steps
         == 7
     )
+
+
+def test_permute_cube_slots_permutes_whole_cubes_per_window():
+    from ldmg.cubes.data import permute_cube_slots
+
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(600, 2, 10)
+    action = torch.randn(600, 16, 2)
+    out = permute_cube_slots({"obs": obs, "action": action}, gen)
+    assert out["action"] is action
+    assert torch.equal(out["obs"][..., :2], obs[..., :2])  # the agent stays first
+    cubes, moved = obs[..., 2:].reshape(600, 2, 4, 2), out["obs"][..., 2:].reshape(600, 2, 4, 2)
+    perms = set()
+    for i in range(600):
+        # each output slot holds one input cube, the same one in both frames
+        match = (moved[i, :, :, None] == cubes[i, :, None, :]).all(-1).all(0)  # (4 out, 4 in)
+        assert torch.equal(match.sum(1), torch.ones(4, dtype=torch.long))
+        assert torch.equal(match.sum(0), torch.ones(4, dtype=torch.long))
+        perms.add(tuple(match.int().argmax(1).tolist()))
+    assert len(perms) == 24  # every permutation occurs in 600 draws
+    again = permute_cube_slots({"obs": obs}, torch.Generator().manual_seed(0))
+    assert torch.equal(again["obs"], out["obs"])
+    with pytest.raises(ValueError, match="obs"):
+        permute_cube_slots({"obs": torch.zeros(3, 2, 8)}, gen)
+
+
+def test_permute_cubes_trains_on_permuted_windows_and_is_recorded(tmp_path, monkeypatch):
+    import ldmg.cubes.train as cubes_train
+
+    seen = []
+
+    def spy(batch, gen):
+        seen.append(batch["obs"].shape)
+        return batch
+
+    monkeypatch.setattr(cubes_train, "permute_cube_slots", spy)
+    train_policy(_policy_cfg(tmp_path / "p", steps=20, permute_cubes=True), synthetic_split())
+    assert len(seen) == 20  # once per training step, never for the validation batches
+    cfg = json.loads((tmp_path / "p" / "config.json").read_text())
+    assert cfg["permute_cubes"] is True
+    seen.clear()
+    train_policy(_policy_cfg(tmp_path / "q", steps=20), synthetic_split())
+    assert seen == []
+
+
+def test_permute_cubes_needs_the_state_observation():
+    image = PolicyConfig(obs_type="image", obs_dim=2)
+    with pytest.raises(ValueError, match=r"^permute_cubes"):
+        TrainPolicyConfig(policy=image, permute_cubes=True)
+    with pytest.raises(ValueError, match=r"^permute_cubes"):
+        TrainPolicyConfig(permute_cubes=1)

@@ -35,7 +35,9 @@ def check_float(
 
 
 def check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
-    if value not in choices:
+    """``value`` is one of ``choices``; a flag (choices True / False) takes a bool only."""
+    flag = any(isinstance(c, bool) for c in choices)
+    if value not in choices or (flag and not isinstance(value, bool)):
         raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
 
 
