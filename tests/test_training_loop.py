@@ -212,13 +212,19 @@ def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
         "policy": {"chunk_start": 0, "action_start": 0},
         "classifier": {"chunk_start": 0},
     }
+    added_top = {"policy": {"permute_cubes": False}, "classifier": {}}
     for what, path in (
         ("policy", default_policy_path()),
         ("classifier", default_classifier_path("softmax_ce")),
     ):
         cfg = cli.build_config([what, "--config", str(path / "config.json")])
         shipped = read_config(path)["extra"]["train_config"]
-        expected = {**shipped, "protocol": None, what: {**shipped[what], **added[what]}}
+        expected = {
+            **shipped,
+            "protocol": None,
+            **added_top[what],
+            what: {**shipped[what], **added[what]},
+        }
         assert cfg.to_dict() == expected
     assert (
         cli.build_config(
