@@ -1,10 +1,12 @@
-"""Counts pinned before the harness redesign: the same seed must keep giving the same
-episodes (shipped policy and classifier), on both CubeTouch backends.
+"""Counts pinned for the shipped policy and classifier: the same seed must keep giving the
+same episodes, on both CubeTouch backends.
 
-These short cells give the same episodes on torch's AVX2, AVX512 and DEFAULT CPU kernels
-(measured on an AVX512 Xeon and on an AVX2 EPYC, the latter also forced to DEFAULT); a
-200-run cell can differ by a few runs between kernel paths (README, "Same seed, same
-counts, on the same kernels")."""
+The first pins were measured with the code of commit 328d3fe, before the harness redesign,
+and held through it. When the shipped policy was replaced by ``size_s28k_seed1``
+(2026-12-21, TRAINING.md) the pins were measured again with that policy, on an AVX2 EPYC
+with torch's AVX2 kernels and again forced to DEFAULT (``ATEN_CPU_CAPABILITY=default``):
+the same episodes both ways. A 200-run cell can differ by a few runs between kernel paths
+(README, "Same seed, same counts, on the same kernels")."""
 
 from __future__ import annotations
 
@@ -18,19 +20,19 @@ from ldmg.models.io import (
     load_policy,
 )
 
-# Measured with the code of commit 328d3fe (before the redesign), 6 runs, seed 7.
+# 6 runs, seed 7, the shipped policy of 2026-12-21 (sha256 b39cc2a6...).
 PINNED = {
     ("cube_blockade", "ldmg", EvalSettings(horizon=60)): (
-        [-1, -1, 1, 3, -1, 1],
-        [60, 60, 16, 23, 60, 8],
+        [1, 1, 1, 1, 0, 1],
+        [24, 37, 21, 25, 59, 8],
     ),
     ("diagonal", "additive", EvalSettings(horizon=60, batch=3)): (
-        [-1, -1, 1, -1, -1, -1],
-        [60, 60, 42, 60, 60, 60],
+        [-1, 1, 1, -1, -1, -1],
+        [60, 51, 51, 60, 60, 60],
     ),
     ("cube_blockade", "none", EvalSettings(horizon=40, repeat="renoise")): (
-        [-1, -1, -1, -1, -1, 1],
-        [40, 40, 40, 40, 40, 9],
+        [1, -1, 1, -1, -1, 1],
+        [32, 40, 21, 40, 40, 8],
     ),
 }
 
