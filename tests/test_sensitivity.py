@@ -309,3 +309,27 @@ def test_oracle_table_records_geometry_and_resumes(patched, tmp_path):
 def test_oracle_table_refuses_dng(capsys):
     assert oracle_table.run(["--methods", "dng"]) == 2
     assert "posterior" in capsys.readouterr().err
+
+
+def test_study_cells_record_the_hashes_of_the_checkpoints_they_ran(tiny, tmp_path):
+    """A spec names its checkpoints by path (None: the shipped ones, which change over
+    time); the cell records the sha256 of the weights that made it."""
+    from ldmg.models.io import file_sha256, save_checkpoint
+
+    policy, clf = tiny
+    save_checkpoint(tmp_path / "p", policy, policy.config)
+    save_checkpoint(tmp_path / "c", clf, clf.config)
+    spec = {
+        "layout": "diagonal",
+        "method": "additive",
+        "runs": 2,
+        "seed": 0,
+        "settings": {"substeps": 1, "horizon": 4},
+        "policy": str(tmp_path / "p"),
+        "classifier": str(tmp_path / "c"),
+    }
+    out = cells.run_study_cell(spec)
+    assert out["checkpoints"] == {
+        "policy": file_sha256(tmp_path / "p" / "model.safetensors"),
+        "classifier": file_sha256(tmp_path / "c" / "model.safetensors"),
+    }

@@ -164,7 +164,8 @@ def run_study_cell(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one cell from its spec (module docstring); returns ``CellResult.to_dict()`` plus
     ``"scale"``, ``"scorer"`` (what the scorer was, with the perturbation), ``"cpu_s"`` (this
     process's CPU seconds for the cell, model loading excluded: on a shared machine a better
-    measure of its cost than ``wall_s``) and ``"spec"``.
+    measure of its cost than ``wall_s``), ``"spec"`` and ``"checkpoints"`` (the sha256 of the
+    policy's and the classifier's weights).
 
     A classifier cell without perturbation runs through ``run_cell``'s own classifier scorer
     (which gives the posterior that ``dng`` reads); PerturbedScorer keeps no posterior."""
@@ -195,7 +196,20 @@ def run_study_cell(spec: dict[str, Any]) -> dict[str, Any]:
     )
     info = factory.info if factory is not None else {"kind": "classifier"}
     cpu = round(time.process_time() - cpu0, 3)
-    out = {**res.to_dict(), "scale": settings.scale, "scorer": info, "cpu_s": cpu, "spec": spec}
+    # The spec names a checkpoint by path (None: the shipped one), which changes over time;
+    # the hashes say which weights made the cell.
+    checkpoints = {
+        "policy": getattr(policy, "checkpoint", {}).get("sha256"),
+        "classifier": getattr(classifier, "checkpoint", {}).get("sha256"),
+    }
+    out = {
+        **res.to_dict(),
+        "scale": settings.scale,
+        "scorer": info,
+        "cpu_s": cpu,
+        "spec": spec,
+        "checkpoints": checkpoints,
+    }
     if spec.get("diagnostics"):
         out["diagnostics"] = summarize_diagnostics(res.diagnostics)
     return out
