@@ -18,8 +18,10 @@ def _store(path) -> dict[str, np.ndarray]:
     return {f"{g}/{k}": np.asarray(a[:]) for g in ("data", "meta") for k, a in root[g].arrays()}
 
 
-def test_vector_backend_collects_the_same_store(tmp_path):
-    # 44 episodes in shards of 8: six lanes, the last one half as long.
+@pytest.mark.parametrize("protocol", ["ldmg", "dynaguide"])
+def test_vector_backend_collects_the_same_store(tmp_path, protocol):
+    # 44 episodes in shards of 8: six lanes, the last one half as long. Under `dynaguide`
+    # the expert, the contact rule, the layout draws and the demo schedule all differ.
     stores, stats = {}, {}
     for backend, workers in (("pymunk", 1), ("vector", 1)):
         out = tmp_path / f"{backend}.zarr"
@@ -32,6 +34,7 @@ def test_vector_backend_collects_the_same_store(tmp_path):
             progress=False,
             paths_png=None,
             backend=backend,
+            protocol=protocol,
         )
         stores[backend] = _store(out)
     a, b = stores["pymunk"], stores["vector"]

@@ -96,7 +96,7 @@ def collect_shard(
     return out
 
 
-def _draw_start(proto: ProtocolConfig, rng: np.random.Generator, tally: Counter) -> dict:
+def draw_start(proto: ProtocolConfig, rng: np.random.Generator, tally: Counter) -> dict:
     """A start state of the ``random`` layout, counted in ``tally``."""
     agent, cubes, angles = LAYOUTS["random"].sample(rng, **proto.layout_sample_kwargs())
     tally["layouts_drawn"] += 1
@@ -134,7 +134,7 @@ def _per_layout(
     0..3), up to 10 tries per cube; a layout where a cube fails 10 times is dropped whole."""
     kept: list[list[Demo]] = []
     while len(kept) < n_episodes // 4:
-        state = _draw_start(proto, rng, tally)
+        state = draw_start(proto, rng, tally)
         demos = []
         for target in range(4):
             for attempt in range(MAX_FAILURES):
@@ -168,7 +168,7 @@ def _sequential(
     state: dict = {}
     for i in range(n_episodes):
         if i % 4 == 0:
-            state, current = _draw_start(proto, rng, tally), -1
+            state, current = draw_start(proto, rng, tally), -1
         failures = 0
         while True:
             demo = _attempt(env, expert, state, i % 4, rng, tally, failures == 0)
@@ -177,7 +177,7 @@ def _sequential(
             failures += 1
             if failures == MAX_FAILURES:
                 tally["layouts_dropped"] += 1
-                state, current, failures = _draw_start(proto, rng, tally), -1, 0
+                state, current, failures = draw_start(proto, rng, tally), -1, 0
         if current < 0:
             current, n_ids = n_ids, n_ids + 1
         flat.append(demo)
@@ -312,17 +312,12 @@ def collect(
     """Collect ``episodes`` demonstrations into the zarr store ``out`` (see the module doc)
     under ``protocol`` (a preset name or a :class:`ProtocolConfig`; recorded in the store's
     ``attrs["protocol"]``). ``backend`` "vector" simulates the shards of each worker
-    together (:mod:`ldmg.cubes.collect_vector`; the same demos; the ``ldmg`` protocol only
-    for now). Returns the store's stats plus ``seconds`` (this call's wall time)."""
+    together (:mod:`ldmg.cubes.collect_vector`; the same demos, under every protocol).
+    Returns the store's stats plus ``seconds`` (this call's wall time)."""
     from tqdm import tqdm
 
     if backend not in BACKENDS:
         raise ValueError(f"--backend: expected one of {BACKENDS}, got {backend!r}")
-    if backend == "vector" and get_protocol(protocol).name != "ldmg":
-        raise ValueError(
-            "--backend vector: collects under the ldmg protocol only for now; use "
-            "--backend pymunk for other protocols"
-        )
     t0 = time.time()
     out = Path(out)
     sizes = shard_sizes(int(episodes), int(shard_size))

@@ -1,8 +1,9 @@
 """``ldmg collect --backend vector``: the same demonstrations as the pymunk backend, batched.
 
 Each shard is a *lane*: the shard's procedure of :func:`ldmg.cubes.collect.collect_shard`
-(draw a layout, try each cube up to ``MAX_FAILURES`` times, drop the layout if one cube keeps
-failing) written as a generator over the shard's own generator
+under its protocol (the ``ldmg`` schedule: draw a layout, try each cube up to
+``MAX_FAILURES`` times, drop the layout if one cube keeps failing; or DynaGuide's sequential
+one) written as a generator over the shard's own generator
 ``default_rng(SeedSequence([seed, shard]))``. A lane yields one candidate demo at a time and
 is sent its result; the candidates of all lanes in flight are stepped together in one
 :class:`~ldmg.cubes.vector.VectorCubeTouch` (exact, so the outcomes are the pymunk env's).
@@ -39,7 +40,7 @@ from ldmg.cubes.expert import (
     Plan,
     box_distance,
 )
-from ldmg.cubes.layouts import LAYOUTS
+from ldmg.cubes.protocol import ProtocolConfig, get_protocol
 from ldmg.cubes.vector import VectorCubeTouch
 
 __all__ = ["collect_lanes", "plan", "run_jobs"]
@@ -158,60 +159,73 @@ def _candidate(
     )
 
 
-def _lane(seed: int, shard: int, n_episodes: int) -> Generator[Request, Result, dict[str, Any]]:
-    """One shard's collection (``collect_shard``'s loop); returns the shard's arrays."""
-    from ldmg.cubes.collect import MAX_FAILURES, OUTCOMES
+def _lane(
+    seed: int, shard: int, n_episodes: int, protocol: ProtocolConfig
+) -> Generator[Request, Result, dict[str, Any]]:
+    """One shard's collection (``collect_shard`` under ``protocol``: its expert, layout draws
+    and demo schedule); returns the shard's arrays."""
+    from ldmg.cubes.collect import COUNTERS, MAX_FAILURES, draw_start
 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(shard)]))
-    expert = BezierExpert()
-    layout = LAYOUTS["random"]
-    kept: list[list[Demo]] = []
-    outcomes: Counter[str] = Counter()
-    first: Counter[str] = Counter()
-    drawn = dropped = unchecked = 0
-    while len(kept) < n_episodes // 4:
-        agent, cubes, angles = layout.sample(rng)
-        drawn += 1
-        state = {
-            "agent_pos": agent,
-            "agent_vel": np.zeros(2),
-            "cube_pos": cubes,
-            "cube_angle": angles,
-        }
-        demos = []
-        for target in range(4):
-            for attempt in range(MAX_FAILURES):
-                demo = yield from _candidate(state, target, rng, expert)
-                outcomes[demo.outcome] += 1
-                unchecked += not demo.plan.checked
-                if attempt == 0:
-                    first["tries"] += 1
-                    first["ok"] += demo.success
+    expert = BezierExpert(**protocol.expert_options())
+    tally: Counter[str] = Counter()
+
+    def attempt(state: dict, target: int, first: bool) -> Generator[Request, Result, Demo]:
+        demo = yield from _candidate(state, target, rng, expert)
+        tally[f"outcome_{demo.outcome}"] += 1
+        tally["unchecked_plans"] += not demo.plan.checked
+        if first:
+            tally["first_attempts"] += 1
+            tally["first_attempt_successes"] += demo.success
+        return demo
+
+    flat: list[Demo] = []
+    layout_of: list[int] = []
+    if protocol.demo_schedule == "sequential":  # collect._sequential
+        n_ids, current = 0, -1
+        state: dict = {}
+        for i in range(n_episodes):
+            if i % 4 == 0:
+                state, current = draw_start(protocol, rng, tally), -1
+            failures = 0
+            while True:
+                demo = yield from attempt(state, i % 4, failures == 0)
                 if demo.success:
-                    demos.append(demo)
                     break
-            else:
-                break
-        if len(demos) < 4:
-            dropped += 1
-            continue
-        kept.append(demos)
-    flat = [d for demos in kept for d in demos]
+                failures += 1
+                if failures == MAX_FAILURES:
+                    tally["layouts_dropped"] += 1
+                    state, current, failures = draw_start(protocol, rng, tally), -1, 0
+            if current < 0:
+                current, n_ids = n_ids, n_ids + 1
+            flat.append(demo)
+            layout_of.append(current)
+    else:  # collect._per_layout
+        n_kept = 0
+        while n_kept < n_episodes // 4:
+            state = draw_start(protocol, rng, tally)
+            demos = []
+            for target in range(4):
+                for k in range(MAX_FAILURES):
+                    demo = yield from attempt(state, target, k == 0)
+                    if demo.success:
+                        demos.append(demo)
+                        break
+                else:
+                    break
+            if len(demos) < 4:
+                tally["layouts_dropped"] += 1
+                continue
+            flat.extend(demos)
+            layout_of.extend([n_kept] * 4)
+            n_kept += 1
     out: dict[str, Any] = {k: np.concatenate([getattr(d, k) for d in flat]) for k in STEP_KEYS}
     out["length"] = np.array([d.length for d in flat], np.int64)
     out["label"] = np.array([d.target for d in flat], np.int64)
-    out["layout"] = np.repeat(np.arange(len(kept), dtype=np.int64), 4)
+    out["layout"] = np.asarray(layout_of, np.int64)
     out["waypoint"] = np.array([d.plan.waypoint is not None for d in flat], bool)
-    counters = {f"outcome_{k}": outcomes[k] for k in OUTCOMES}
-    counters.update(
-        layouts_drawn=drawn,
-        layouts_dropped=dropped,
-        first_attempts=first["tries"],
-        first_attempt_successes=first["ok"],
-        unchecked_plans=unchecked,
-    )
-    for k, v in counters.items():
-        out[k] = np.array(v, np.int64)
+    for k in COUNTERS:
+        out[k] = np.array(tally[k], np.int64)
     return out
 
 
@@ -219,12 +233,15 @@ def collect_lanes(
     seed: int,
     shards: Sequence[tuple[int, int]],
     on_done: Callable[[int, dict[str, Any]], None],
+    protocol: str | ProtocolConfig = "ldmg",
 ) -> None:
-    """Collect the shards ``(shard index, episodes)`` together, one lane each; calls
-    ``on_done(shard, arrays)`` as each finishes, with the arrays ``collect_shard`` returns."""
-    lanes = [_lane(seed, s, n) for s, n in shards]
+    """Collect the shards ``(shard index, episodes)`` together under ``protocol``, one lane
+    each; calls ``on_done(shard, arrays)`` as each finishes, with the arrays
+    ``collect_shard`` returns for the same shard and protocol."""
+    proto = get_protocol(protocol)
+    lanes = [_lane(seed, s, n, proto) for s, n in shards]
     n_lanes = len(lanes)
-    env = VectorCubeTouch("random", n_lanes, MAX_DEMO_STEPS)
+    env = VectorCubeTouch("random", n_lanes, MAX_DEMO_STEPS, **proto.env_kwargs())
     steps = MAX_DEMO_STEPS
     actions = np.zeros((n_lanes, steps, 2), np.float32)
     rec = {
@@ -276,20 +293,21 @@ def collect_lanes(
 def _work_lanes(jobs: list[tuple]) -> int:
     from ldmg.cubes.collect import _shard_path, _write_atomic
 
-    seed, shard_dir = jobs[0][0], Path(jobs[0][3])
+    seed, shard_dir, protocol = jobs[0][0], Path(jobs[0][3]), jobs[0][4]
     collect_lanes(
         seed,
         [(s, n) for _, s, n, *_ in jobs],
         lambda s, arrays: _write_atomic(_shard_path(shard_dir, s), arrays),
+        protocol,
     )
     return sum(n for _, _, n, *_ in jobs)
 
 
 def run_jobs(jobs: list[tuple], workers: int) -> Generator[int, None, None]:
-    """Collect the shard jobs ``(seed, shard, episodes, shard_dir)`` of ``collect`` with up to
-    ``workers`` processes, each running its share of the shards as lanes of one batch (job i
-    goes to process i mod workers) and writing each shard file as it finishes.
-    Yields the episodes of each process's shards when that process is done."""
+    """Collect the shard jobs ``(seed, shard, episodes, shard_dir, protocol dict)`` of
+    ``collect`` with up to ``workers`` processes, each running its share of the shards as
+    lanes of one batch (job i goes to process i mod workers) and writing each shard file as
+    it finishes. Yields the episodes of each process's shards when that process is done."""
     groups = [jobs[w :: max(1, int(workers))] for w in range(max(1, int(workers)))]
     groups = [g for g in groups if g]
     if len(groups) <= 1:
