@@ -475,3 +475,13 @@ def test_eval_reads_the_executor_keys_of_older_config_files(tmp_path):
     assert cli_eval.parse(["--config", str(tmp_path / "c.json"), "--workers", "4"]).execution == (
         ExecutorOptions("ray", 4, None)
     )
+
+
+def test_perf_denoiser_ratio_times_both_batch_sizes():
+    from ldmg.cubes.perf import denoiser_ratio
+    from ldmg.models.policy import DiffusionPolicy, PolicyConfig
+
+    policy = DiffusionPolicy(PolicyConfig(down_dims=(8, 16), step_embed_dim=8, n_groups=4))
+    d = denoiser_ratio(policy.eval(), 6, reps=1)
+    assert d["batch"] == 6 and d["t1_s"] > 0 and d["tbatch_s"] > 0
+    assert d["per_sample_ratio"] == pytest.approx(d["t1_s"] * 6 / d["tbatch_s"])

@@ -7,6 +7,9 @@ Both modes run the same cell (same layout, method, settings, seed, so the same s
 states): batched on the vectorised backend, and one at a time on the pymunk reference env,
 as DynaGuide's scripts run (a batch of one). Reports rollouts and env steps per second for
 each, the speed-up, and the profile's top entries of the batched run (what is left to cut).
+It also times one denoiser call at batch 1 and at batch ``--runs`` (:func:`denoiser_ratio`):
+the per-sample speed-up the UNet alone allows, a ceiling on the rollouts' speed-up since the
+denoiser is most of both modes' time.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import cProfile
 import io
 import platform
 import pstats
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,6 +77,33 @@ def main(argv: list[str] | None = None) -> int:
     return module_main(PROG, parse, run, argv)
 
 
+def denoiser_ratio(policy: torch.nn.Module, batch: int, reps: int = 5) -> dict[str, float]:
+    """Seconds of one call of ``policy.denoise`` (no grad) at batch 1 and at ``batch``, and
+    the per-sample speed-up ``t1 / (t_batch / batch)``, for a state-observation policy.
+    Inputs: noisy chunks (B, horizon, action_dim) at level k = 50, conditioned on random
+    observations (B, obs_horizon, obs_dim) in [-1, 1]; each size is warmed up
+    once, then the fastest of ``reps`` rounds (of 20 calls at batch 1, 1 call at ``batch``)
+    is kept."""
+    cfg = policy.config
+
+    def timed(b: int, calls: int) -> float:
+        x = torch.randn(b, cfg.horizon, cfg.action_dim)
+        k = torch.full((b,), 50)
+        cond = policy.make_cond(torch.rand(b, cfg.obs_horizon, cfg.obs_dim) * 2 - 1)
+        with torch.no_grad():
+            policy.denoise(x, k, cond)
+            best = float("inf")
+            for _ in range(reps):
+                t = time.perf_counter()
+                for _ in range(calls):
+                    policy.denoise(x, k, cond)
+                best = min(best, (time.perf_counter() - t) / calls)
+        return best
+
+    t1, tb = timed(1, 20), timed(int(batch), 1)
+    return {"batch": int(batch), "t1_s": t1, "tbatch_s": tb, "per_sample_ratio": t1 * batch / tb}
+
+
 def run(a: PerfCommand) -> int:
     torch.set_num_threads(a.threads)
     policy, classifier, _ = load_models(a.policy, a.classifier)
@@ -94,6 +125,8 @@ def run(a: PerfCommand) -> int:
     pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(a.profile_top)
     profile_text = buf.getvalue()
     speedup = rows[0][3] / rows[1][3]
+    state_policy = getattr(getattr(policy, "config", None), "obs_type", None) == "state"
+    den = denoiser_ratio(policy, a.runs) if state_policy else None
     text = [
         f"{a.layout} / {a.method}, paper settings, seed {a.seed}; torch {torch.__version__}, "
         f"{a.threads} thread(s), {platform.machine()}",
@@ -104,6 +137,14 @@ def run(a: PerfCommand) -> int:
         "",
         f"Speed-up of batched over one at a time: {speedup:.1f}x (rollouts per second), "
         f"{rows[0][4] / rows[1][4]:.1f}x (env steps per second).",
+        "",
+        (
+            f"One denoiser call (no grad): {1e3 * den['t1_s']:.2f} ms at batch 1, "
+            f"{1e3 * den['tbatch_s']:.1f} ms at batch {den['batch']}: "
+            f"{den['per_sample_ratio']:.1f}x per sample, the ceiling the UNet alone allows."
+            if den
+            else "One denoiser call: not timed (a state-observation policy only)."
+        ),
         "",
         f"Top {a.profile_top} entries of the profile of a batched run of {a.profile_runs} "
         "episodes (by own time; the profiler's overhead inflates small Python calls):",
