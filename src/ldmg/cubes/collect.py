@@ -24,6 +24,7 @@ import shutil
 import sys
 import time
 from collections import Counter
+from collections.abc import Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -69,6 +70,12 @@ def shard_sizes(episodes: int, shard_size: int) -> list[int]:
     return [shard_size] * full + ([rest] if rest else [])
 
 
+# A demo schedule is a generator: it yields (start state, target cube) for each attempt, is
+# sent the attempt's Demo, and returns (the kept demos, their layout ids within the shard).
+# collect_shard drives it with the pymunk env; collect_vector drives it with batched lanes.
+Schedule = Generator[tuple[dict, int], Demo, tuple[list[Demo], np.ndarray]]
+
+
 def collect_shard(
     seed: int, shard_index: int, n_episodes: int, protocol: str | ProtocolConfig = "ldmg"
 ) -> dict[str, Any]:
@@ -83,9 +90,20 @@ def collect_shard(
     env = CubeTouchEnv(obs_mode="state", max_episode_steps=MAX_DEMO_STEPS, **proto.env_kwargs())
     expert = BezierExpert(**proto.expert_options())
     tally: Counter[str] = Counter()
-    schedule = _sequential if proto.demo_schedule == "sequential" else _per_layout
-    flat, layout_of = schedule(env, expert, proto, rng, n_episodes, tally)
+    schedule = demo_schedule(proto, rng, n_episodes, tally)
+    try:
+        request = next(schedule)
+        while True:
+            state, target = request
+            request = schedule.send(run_demo(env, target, rng, expert, start_state=state))
+    except StopIteration as stop:
+        flat, layout_of = stop.value
     env.close()
+    return shard_arrays(flat, layout_of, tally)
+
+
+def shard_arrays(flat: list[Demo], layout_of: np.ndarray, tally: Counter) -> dict[str, Any]:
+    """A shard file's arrays: the kept demos' steps, per-episode fields and the counters."""
     out: dict[str, Any] = {k: np.concatenate([getattr(d, k) for d in flat]) for k in STEP_KEYS}
     out["length"] = np.array([d.length for d in flat], np.int64)
     out["label"] = np.array([d.target for d in flat], np.int64)
@@ -96,24 +114,26 @@ def collect_shard(
     return out
 
 
-def draw_start(proto: ProtocolConfig, rng: np.random.Generator, tally: Counter) -> dict:
+def demo_schedule(
+    proto: ProtocolConfig, rng: np.random.Generator, n_episodes: int, tally: Counter
+) -> Schedule:
+    """The protocol's demo schedule (see :data:`Schedule`), counting into ``tally``."""
+    if proto.demo_schedule == "sequential":
+        return _sequential(proto, rng, n_episodes, tally)
+    return _per_layout(proto, rng, n_episodes, tally)
+
+
+def _draw_start(proto: ProtocolConfig, rng: np.random.Generator, tally: Counter) -> dict:
     """A start state of the ``random`` layout, counted in ``tally``."""
     agent, cubes, angles = LAYOUTS["random"].sample(rng, **proto.layout_sample_kwargs())
     tally["layouts_drawn"] += 1
     return {"agent_pos": agent, "agent_vel": np.zeros(2), "cube_pos": cubes, "cube_angle": angles}
 
 
-def _attempt(
-    env: Any,
-    expert: BezierExpert,
-    state: dict,
-    target: int,
-    rng: np.random.Generator,
-    tally: Counter,
-    first: bool,
-) -> Demo:
-    """One demo from ``state`` toward ``target``, counted in ``tally``."""
-    demo = run_demo(env, target, rng, expert, start_state=state)
+def _attempt(state: dict, target: int, tally: Counter, first: bool) -> Generator:
+    """One attempt from ``state`` toward ``target``: yields the request, is sent the Demo,
+    counts it in ``tally`` and returns it."""
+    demo = yield state, target
     tally[f"outcome_{demo.outcome}"] += 1
     tally["unchecked_plans"] += not demo.plan.checked
     if first:
@@ -123,22 +143,17 @@ def _attempt(
 
 
 def _per_layout(
-    env: Any,
-    expert: BezierExpert,
-    proto: ProtocolConfig,
-    rng: np.random.Generator,
-    n_episodes: int,
-    tally: Counter,
-) -> tuple[list[Demo], np.ndarray]:
+    proto: ProtocolConfig, rng: np.random.Generator, n_episodes: int, tally: Counter
+) -> Schedule:
     """This project's schedule: each layout is demonstrated toward all four cubes (labels
     0..3), up to 10 tries per cube; a layout where a cube fails 10 times is dropped whole."""
     kept: list[list[Demo]] = []
     while len(kept) < n_episodes // 4:
-        state = draw_start(proto, rng, tally)
+        state = _draw_start(proto, rng, tally)
         demos = []
         for target in range(4):
             for attempt in range(MAX_FAILURES):
-                demo = _attempt(env, expert, state, target, rng, tally, attempt == 0)
+                demo = yield from _attempt(state, target, tally, attempt == 0)
                 if demo.success:
                     demos.append(demo)
                     break
@@ -152,13 +167,8 @@ def _per_layout(
 
 
 def _sequential(
-    env: Any,
-    expert: BezierExpert,
-    proto: ProtocolConfig,
-    rng: np.random.Generator,
-    n_episodes: int,
-    tally: Counter,
-) -> tuple[list[Demo], np.ndarray]:
+    proto: ProtocolConfig, rng: np.random.Generator, n_episodes: int, tally: Counter
+) -> Schedule:
     """DynaGuide's schedule: kept demo i targets cube i mod 4; a new layout is drawn before
     every demo with i mod 4 == 0 and after 10 failed tries in a row (counted as dropped; the
     demos already kept on it stay). Layout ids count the layouts that kept a demo."""
@@ -168,16 +178,16 @@ def _sequential(
     state: dict = {}
     for i in range(n_episodes):
         if i % 4 == 0:
-            state, current = draw_start(proto, rng, tally), -1
+            state, current = _draw_start(proto, rng, tally), -1
         failures = 0
         while True:
-            demo = _attempt(env, expert, state, i % 4, rng, tally, failures == 0)
+            demo = yield from _attempt(state, i % 4, tally, failures == 0)
             if demo.success:
                 break
             failures += 1
             if failures == MAX_FAILURES:
                 tally["layouts_dropped"] += 1
-                state, current, failures = draw_start(proto, rng, tally), -1, 0
+                state, current, failures = _draw_start(proto, rng, tally), -1, 0
         if current < 0:
             current, n_ids = n_ids, n_ids + 1
         flat.append(demo)

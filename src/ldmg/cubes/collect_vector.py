@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from ldmg.cubes.constants import AGENT_RADIUS, CUBE_MARGIN, WORLD, px_to_action
-from ldmg.cubes.data import STEP_KEYS
 from ldmg.cubes.expert import (
     _DENSE,
     CLEARANCE,
@@ -162,71 +161,24 @@ def _candidate(
 def _lane(
     seed: int, shard: int, n_episodes: int, protocol: ProtocolConfig
 ) -> Generator[Request, Result, dict[str, Any]]:
-    """One shard's collection (``collect_shard`` under ``protocol``: its expert, layout draws
-    and demo schedule); returns the shard's arrays."""
-    from ldmg.cubes.collect import COUNTERS, MAX_FAILURES, draw_start
+    """One shard's collection: ``collect_shard`` under ``protocol`` (its expert and its demo
+    schedule, :func:`ldmg.cubes.collect.demo_schedule`), with each attempt run as a
+    candidate of the batch; returns the shard's arrays."""
+    from ldmg.cubes.collect import demo_schedule, shard_arrays
 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(shard)]))
     expert = BezierExpert(**protocol.expert_options())
     tally: Counter[str] = Counter()
-
-    def attempt(state: dict, target: int, first: bool) -> Generator[Request, Result, Demo]:
-        demo = yield from _candidate(state, target, rng, expert)
-        tally[f"outcome_{demo.outcome}"] += 1
-        tally["unchecked_plans"] += not demo.plan.checked
-        if first:
-            tally["first_attempts"] += 1
-            tally["first_attempt_successes"] += demo.success
-        return demo
-
-    flat: list[Demo] = []
-    layout_of: list[int] = []
-    if protocol.demo_schedule == "sequential":  # collect._sequential
-        n_ids, current = 0, -1
-        state: dict = {}
-        for i in range(n_episodes):
-            if i % 4 == 0:
-                state, current = draw_start(protocol, rng, tally), -1
-            failures = 0
-            while True:
-                demo = yield from attempt(state, i % 4, failures == 0)
-                if demo.success:
-                    break
-                failures += 1
-                if failures == MAX_FAILURES:
-                    tally["layouts_dropped"] += 1
-                    state, current, failures = draw_start(protocol, rng, tally), -1, 0
-            if current < 0:
-                current, n_ids = n_ids, n_ids + 1
-            flat.append(demo)
-            layout_of.append(current)
-    else:  # collect._per_layout
-        n_kept = 0
-        while n_kept < n_episodes // 4:
-            state = draw_start(protocol, rng, tally)
-            demos = []
-            for target in range(4):
-                for k in range(MAX_FAILURES):
-                    demo = yield from attempt(state, target, k == 0)
-                    if demo.success:
-                        demos.append(demo)
-                        break
-                else:
-                    break
-            if len(demos) < 4:
-                tally["layouts_dropped"] += 1
-                continue
-            flat.extend(demos)
-            layout_of.extend([n_kept] * 4)
-            n_kept += 1
-    out: dict[str, Any] = {k: np.concatenate([getattr(d, k) for d in flat]) for k in STEP_KEYS}
-    out["length"] = np.array([d.length for d in flat], np.int64)
-    out["label"] = np.array([d.target for d in flat], np.int64)
-    out["layout"] = np.asarray(layout_of, np.int64)
-    out["waypoint"] = np.array([d.plan.waypoint is not None for d in flat], bool)
-    for k in COUNTERS:
-        out[k] = np.array(tally[k], np.int64)
-    return out
+    schedule = demo_schedule(protocol, rng, n_episodes, tally)
+    try:
+        request = next(schedule)
+        while True:
+            state, target = request
+            demo = yield from _candidate(state, target, rng, expert)
+            request = schedule.send(demo)
+    except StopIteration as stop:
+        flat, layout_of = stop.value
+    return shard_arrays(flat, layout_of, tally)
 
 
 def collect_lanes(
