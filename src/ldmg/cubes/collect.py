@@ -130,7 +130,9 @@ def _draw_start(proto: ProtocolConfig, rng: np.random.Generator, tally: Counter)
     return {"agent_pos": agent, "agent_vel": np.zeros(2), "cube_pos": cubes, "cube_angle": angles}
 
 
-def _attempt(state: dict, target: int, tally: Counter, first: bool) -> Generator:
+def _attempt(
+    state: dict, target: int, tally: Counter, first: bool
+) -> Generator[tuple[dict, int], Demo, Demo]:
     """One attempt from ``state`` toward ``target``: yields the request, is sent the Demo,
     counts it in ``tally`` and returns it."""
     demo = yield state, target
