@@ -485,3 +485,18 @@ def test_perf_denoiser_ratio_times_both_batch_sizes():
     d = denoiser_ratio(policy.eval(), 6, reps=1)
     assert d["batch"] == 6 and d["t1_s"] > 0 and d["tbatch_s"] > 0
     assert d["per_sample_ratio"] == pytest.approx(d["t1_s"] * 6 / d["tbatch_s"])
+
+
+def test_perf_denoiser_op_shares_sum_to_one_and_bound_the_conv_ceiling():
+    from ldmg.cubes.perf import denoiser_ratio
+    from ldmg.models.policy import DiffusionPolicy, PolicyConfig
+
+    policy = DiffusionPolicy(PolicyConfig(down_dims=(8, 16), step_embed_dim=8, n_groups=4))
+    d = denoiser_ratio(policy.eval(), 6, reps=1)
+    sh = d["shares"]
+    assert set(sh) == {"conv", "mish", "group_norm", "other"}
+    assert sum(sh.values()) == pytest.approx(1.0)
+    assert 0 < sh["conv"] < 1 and sh["mish"] > 0 and sh["group_norm"] > 0
+    # the convolutions are part of the batched call, so dropping the rest can only gain
+    assert d["conv_ceiling"] == pytest.approx(d["per_sample_ratio"] / sh["conv"])
+    assert d["conv_ceiling"] > d["per_sample_ratio"]

@@ -1,7 +1,7 @@
 """Batched evaluation against one rollout at a time, side by side in one run.
 
     python -m ldmg.cubes.perf [--layout cube_blockade --method ldmg --runs 50]
-        [--sequential-runs N] [--threads 1] [--out results/bench_rollouts.md]
+        [--sequential-runs N] [--threads 1] [--compiled] [--out results/bench_rollouts.md]
 
 Both modes run the same cell (same layout, method, settings, seed, so the same start
 states): batched on the vectorised backend, and one at a time on the pymunk reference env,
@@ -9,7 +9,9 @@ as DynaGuide's scripts run (a batch of one). Reports rollouts and env steps per 
 each, the speed-up, and the profile's top entries of the batched run (what is left to cut).
 It also times one denoiser call at batch 1 and at batch ``--runs`` (:func:`denoiser_ratio`):
 the per-sample speed-up the UNet alone allows, a ceiling on the rollouts' speed-up since the
-denoiser is most of both modes' time.
+denoiser is most of both modes' time, with the shares of the batched call's time per op
+family and the speed-up left were everything but the convolutions free. ``--compiled`` also
+times ``torch.compile`` of the denoiser in both modes.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ class PerfCommand:
     """profile entries to report"""
     profile_runs: int = 100
     """episodes of the profiled run"""
+    compiled: bool = False
+    """also time torch.compile(policy.denoise) at batch 1 and --runs (needs a C++ compiler)"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
 
@@ -77,31 +81,85 @@ def main(argv: list[str] | None = None) -> int:
     return module_main(PROG, parse, run, argv)
 
 
-def denoiser_ratio(policy: torch.nn.Module, batch: int, reps: int = 5) -> dict[str, float]:
+def _denoise_inputs(policy: torch.nn.Module, b: int) -> tuple[torch.Tensor, ...]:
+    """Noisy chunks (b, horizon, action_dim) at level k = 50 and the conditioning of random
+    observations (b, obs_horizon, obs_dim) in [-1, 1]."""
+    cfg = policy.config
+    x = torch.randn(b, cfg.horizon, cfg.action_dim)
+    k = torch.full((b,), 50)
+    cond = policy.make_cond(torch.rand(b, cfg.obs_horizon, cfg.obs_dim) * 2 - 1)
+    return x, k, cond
+
+
+def _best_time(fn, args: tuple[torch.Tensor, ...], calls: int, reps: int) -> float:
+    """Fastest mean seconds per call of ``fn(*args)`` over ``reps`` rounds of ``calls`` calls
+    (after one warm-up call), without grad."""
+    with torch.no_grad():
+        fn(*args)
+        best = float("inf")
+        for _ in range(reps):
+            t = time.perf_counter()
+            for _ in range(calls):
+                fn(*args)
+            best = min(best, (time.perf_counter() - t) / calls)
+    return best
+
+
+# Op families of the UNet's own time at the large batch (torch.profiler's self CPU time).
+OP_FAMILIES = {"conv": ("convolution",), "mish": ("mish",), "group_norm": ("group_norm",)}
+
+
+def _op_shares(fn, args: tuple[torch.Tensor, ...], reps: int) -> dict[str, float]:
+    """Share of self CPU time of ``reps`` calls of ``fn(*args)`` per op family of
+    :data:`OP_FAMILIES` (the rest under ``"other"``); the shares sum to 1."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.no_grad():
+        fn(*args)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(reps):
+                fn(*args)
+    total, shares = 0.0, dict.fromkeys([*OP_FAMILIES, "other"], 0.0)
+    for ev in prof.key_averages():
+        t = float(ev.self_cpu_time_total)
+        total += t
+        fam = next((f for f, keys in OP_FAMILIES.items() if any(k in ev.key for k in keys)), None)
+        shares[fam or "other"] += t
+    return {f: v / total for f, v in shares.items()} if total > 0 else shares
+
+
+def denoiser_ratio(
+    policy: torch.nn.Module, batch: int, reps: int = 5, compiled: bool = False
+) -> dict:
     """Seconds of one call of ``policy.denoise`` (no grad) at batch 1 and at ``batch``, and
     the per-sample speed-up ``t1 / (t_batch / batch)``, for a state-observation policy.
     Inputs: noisy chunks (B, horizon, action_dim) at level k = 50, conditioned on random
     observations (B, obs_horizon, obs_dim) in [-1, 1]; each size is warmed up
     once, then the fastest of ``reps`` rounds (of 20 calls at batch 1, 1 call at ``batch``)
-    is kept."""
-    cfg = policy.config
+    is kept.
 
-    def timed(b: int, calls: int) -> float:
-        x = torch.randn(b, cfg.horizon, cfg.action_dim)
-        k = torch.full((b,), 50)
-        cond = policy.make_cond(torch.rand(b, cfg.obs_horizon, cfg.obs_dim) * 2 - 1)
-        with torch.no_grad():
-            policy.denoise(x, k, cond)
-            best = float("inf")
-            for _ in range(reps):
-                t = time.perf_counter()
-                for _ in range(calls):
-                    policy.denoise(x, k, cond)
-                best = min(best, (time.perf_counter() - t) / calls)
-        return best
-
-    t1, tb = timed(1, 20), timed(int(batch), 1)
-    return {"batch": int(batch), "t1_s": t1, "tbatch_s": tb, "per_sample_ratio": t1 * batch / tb}
+    Also the shares of the batched call's time per op family (``shares``: conv, mish,
+    group_norm, other) and ``conv_ceiling = t1 * batch / (t_batch * shares["conv"])``: the
+    per-sample speed-up if everything but the convolutions cost nothing at ``batch`` and the
+    batch-1 call stayed as it is. With ``compiled``, the same two timings of
+    ``torch.compile(policy.denoise)`` (inductor; needs a C++ compiler) as ``t1_compiled_s``
+    and ``tbatch_compiled_s``."""
+    x1, xb = _denoise_inputs(policy, 1), _denoise_inputs(policy, int(batch))
+    t1, tb = _best_time(policy.denoise, x1, 20, reps), _best_time(policy.denoise, xb, 1, reps)
+    shares = _op_shares(policy.denoise, xb, max(1, min(reps, 3)))
+    out: dict = {
+        "batch": int(batch),
+        "t1_s": t1,
+        "tbatch_s": tb,
+        "per_sample_ratio": t1 * batch / tb,
+        "shares": shares,
+        "conv_ceiling": t1 * batch / (tb * shares["conv"]) if shares["conv"] > 0 else float("inf"),
+    }
+    if compiled:
+        fn = torch.compile(policy.denoise, dynamic=False)
+        out["tbatch_compiled_s"] = _best_time(fn, xb, 1, reps)
+        out["t1_compiled_s"] = _best_time(fn, x1, 20, reps)
+    return out
 
 
 def run(a: PerfCommand) -> int:
@@ -126,7 +184,7 @@ def run(a: PerfCommand) -> int:
     profile_text = buf.getvalue()
     speedup = rows[0][3] / rows[1][3]
     state_policy = getattr(getattr(policy, "config", None), "obs_type", None) == "state"
-    den = denoiser_ratio(policy, a.runs) if state_policy else None
+    den = denoiser_ratio(policy, a.runs, compiled=a.compiled) if state_policy else None
     text = [
         f"{a.layout} / {a.method}, paper settings, seed {a.seed}; torch {torch.__version__}, "
         f"{a.threads} thread(s), {platform.machine()}",
@@ -138,13 +196,7 @@ def run(a: PerfCommand) -> int:
         f"Speed-up of batched over one at a time: {speedup:.1f}x (rollouts per second), "
         f"{rows[0][4] / rows[1][4]:.1f}x (env steps per second).",
         "",
-        (
-            f"One denoiser call (no grad): {1e3 * den['t1_s']:.2f} ms at batch 1, "
-            f"{1e3 * den['tbatch_s']:.1f} ms at batch {den['batch']}: "
-            f"{den['per_sample_ratio']:.1f}x per sample, the ceiling the UNet alone allows."
-            if den
-            else "One denoiser call: not timed (a state-observation policy only)."
-        ),
+        *(_denoiser_lines(den) if den else ["One denoiser call: not timed (state policy only)."]),
         "",
         f"Top {a.profile_top} entries of the profile of a batched run of {a.profile_runs} "
         "episodes (by own time; the profiler's overhead inflates small Python calls):",
@@ -159,6 +211,30 @@ def run(a: PerfCommand) -> int:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(out + "\n")
     return 0
+
+
+def _denoiser_lines(den: dict) -> list[str]:
+    """The report's paragraph on one denoiser call (:func:`denoiser_ratio`'s result)."""
+    sh = den["shares"]
+    lines = [
+        f"One denoiser call (no grad): {1e3 * den['t1_s']:.2f} ms at batch 1, "
+        f"{1e3 * den['tbatch_s']:.1f} ms at batch {den['batch']}: "
+        f"{den['per_sample_ratio']:.1f}x per sample, the ceiling the UNet alone allows. "
+        f"Of the batched call's time, convolutions take {100 * sh['conv']:.0f}%, Mish "
+        f"{100 * sh['mish']:.0f}%, GroupNorm {100 * sh['group_norm']:.0f}%, the rest "
+        f"{100 * sh['other']:.0f}% (torch.profiler, self CPU time). Were everything but the "
+        f"convolutions free at batch {den['batch']}, and the batch-1 call as it is, the "
+        f"per-sample speed-up would be {den['conv_ceiling']:.1f}x.",
+    ]
+    if "t1_compiled_s" in den:
+        c1, cb = den["t1_compiled_s"], den["tbatch_compiled_s"]
+        lines += [
+            "",
+            f"Compiled (torch.compile, inductor): {1e3 * c1:.2f} ms at batch 1, {1e3 * cb:.1f} ms "
+            f"at batch {den['batch']}: {c1 * den['batch'] / cb:.1f}x per sample compiled in both "
+            f"modes, {den['t1_s'] * den['batch'] / cb:.1f}x with the batch-1 call left eager.",
+        ]
+    return lines
 
 
 def _profile_rows(text: str) -> list[str]:
