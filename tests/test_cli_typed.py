@@ -482,7 +482,7 @@ def test_perf_denoiser_ratio_times_both_batch_sizes():
     from ldmg.models.policy import DiffusionPolicy, PolicyConfig
 
     policy = DiffusionPolicy(PolicyConfig(down_dims=(8, 16), step_embed_dim=8, n_groups=4))
-    d = denoiser_ratio(policy.eval(), 6, reps=1)
+    d = denoiser_ratio(policy.eval(), 6, min_run_time=0.05)
     assert d["batch"] == 6 and d["t1_s"] > 0 and d["tbatch_s"] > 0
     assert d["per_sample_ratio"] == pytest.approx(d["t1_s"] * 6 / d["tbatch_s"])
 
@@ -492,7 +492,7 @@ def test_perf_denoiser_op_shares_sum_to_one_and_bound_the_conv_ceiling():
     from ldmg.models.policy import DiffusionPolicy, PolicyConfig
 
     policy = DiffusionPolicy(PolicyConfig(down_dims=(8, 16), step_embed_dim=8, n_groups=4))
-    d = denoiser_ratio(policy.eval(), 6, reps=1)
+    d = denoiser_ratio(policy.eval(), 6, min_run_time=0.05)
     sh = d["shares"]
     assert set(sh) == {"conv", "mish", "group_norm", "other"}
     assert sum(sh.values()) == pytest.approx(1.0)

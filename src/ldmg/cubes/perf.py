@@ -20,11 +20,11 @@ import cProfile
 import io
 import platform
 import pstats
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch.utils import benchmark
 
 from ldmg.cubes.evaluation.models import load_models
 from ldmg.cubes.evaluation.rollout import METHODS, EvalSettings, run_cell
@@ -91,18 +91,20 @@ def _denoise_inputs(policy: torch.nn.Module, b: int) -> tuple[torch.Tensor, ...]
     return x, k, cond
 
 
-def _best_time(fn, args: tuple[torch.Tensor, ...], calls: int, reps: int) -> float:
-    """Fastest mean seconds per call of ``fn(*args)`` over ``reps`` rounds of ``calls`` calls
-    (after one warm-up call), without grad."""
-    with torch.no_grad():
-        fn(*args)
-        best = float("inf")
-        for _ in range(reps):
-            t = time.perf_counter()
-            for _ in range(calls):
-                fn(*args)
-            best = min(best, (time.perf_counter() - t) / calls)
-    return best
+def _median_time(fn, args: tuple[torch.Tensor, ...], min_run_time: float) -> float:
+    """Median seconds per call of ``fn(*args)`` without grad (torch.utils.benchmark's
+    blocked autorange, on the command's torch threads), after one untimed call (which is
+    where ``torch.compile`` compiles)."""
+
+    def call() -> None:
+        with torch.no_grad():
+            fn(*args)
+
+    call()
+    timer = benchmark.Timer(
+        stmt="call()", globals={"call": call}, num_threads=torch.get_num_threads()
+    )
+    return timer.blocked_autorange(min_run_time=min_run_time).median
 
 
 # Op families of the UNet's own time at the large batch (torch.profiler's self CPU time).
@@ -129,14 +131,13 @@ def _op_shares(fn, args: tuple[torch.Tensor, ...], reps: int) -> dict[str, float
 
 
 def denoiser_ratio(
-    policy: torch.nn.Module, batch: int, reps: int = 5, compiled: bool = False
+    policy: torch.nn.Module, batch: int, min_run_time: float = 1.0, compiled: bool = False
 ) -> dict:
     """Seconds of one call of ``policy.denoise`` (no grad) at batch 1 and at ``batch``, and
     the per-sample speed-up ``t1 / (t_batch / batch)``, for a state-observation policy.
     Inputs: noisy chunks (B, horizon, action_dim) at level k = 50, conditioned on random
-    observations (B, obs_horizon, obs_dim) in [-1, 1]; each size is warmed up
-    once, then the fastest of ``reps`` rounds (of 20 calls at batch 1, 1 call at ``batch``)
-    is kept.
+    observations (B, obs_horizon, obs_dim) in [-1, 1]; each time is the median over at least
+    ``min_run_time`` seconds of calls (torch.utils.benchmark).
 
     Also the shares of the batched call's time per op family (``shares``: conv, mish,
     group_norm, other) and ``conv_ceiling = t1 * batch / (t_batch * shares["conv"])``: the
@@ -145,8 +146,9 @@ def denoiser_ratio(
     ``torch.compile(policy.denoise)`` (inductor; needs a C++ compiler) as ``t1_compiled_s``
     and ``tbatch_compiled_s``."""
     x1, xb = _denoise_inputs(policy, 1), _denoise_inputs(policy, int(batch))
-    t1, tb = _best_time(policy.denoise, x1, 20, reps), _best_time(policy.denoise, xb, 1, reps)
-    shares = _op_shares(policy.denoise, xb, max(1, min(reps, 3)))
+    t1 = _median_time(policy.denoise, x1, min_run_time)
+    tb = _median_time(policy.denoise, xb, min_run_time)
+    shares = _op_shares(policy.denoise, xb, 3)
     out: dict = {
         "batch": int(batch),
         "t1_s": t1,
@@ -157,8 +159,8 @@ def denoiser_ratio(
     }
     if compiled:
         fn = torch.compile(policy.denoise, dynamic=False)
-        out["tbatch_compiled_s"] = _best_time(fn, xb, 1, reps)
-        out["t1_compiled_s"] = _best_time(fn, x1, 20, reps)
+        out["tbatch_compiled_s"] = _median_time(fn, xb, min_run_time)
+        out["t1_compiled_s"] = _median_time(fn, x1, min_run_time)
     return out
 
 
