@@ -12,7 +12,7 @@ LEROBOT_PY ?= $(firstword $(foreach p,python3.12 $(wildcard $(HOME)/.pyenv/versi
 LEROBOT_VENV ?= $(HOME)/.cache/ldmg/venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: venv test lint format reproduce ablation clean test-lerobot lerobot-venv
+.PHONY: venv test lint typecheck format reproduce ablation clean test-lerobot lerobot-venv
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -27,6 +27,7 @@ venv: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 	$(BIN)/pytest
 	@if [ -n "$$LDMG_SKIP_LEROBOT" ]; then \
 	  echo "make test: LeRobot integration tests skipped (LDMG_SKIP_LEROBOT is set)"; \
@@ -42,27 +43,31 @@ $(LEROBOT_STAMP): pyproject.toml Makefile
 	$(LEROBOT_VENV)/bin/pip install --quiet --upgrade pip
 	$(LEROBOT_VENV)/bin/pip install --quiet torch==2.13.0 torchvision==0.28.0
 	# ldmg's own dependencies, the lerobot extra and the bench extra (CubeTouch: the
-	# `ldmg eval --policy lerobot:DIR` tests and training); the tests import ldmg from src/.
+	# `ldmg cubes eval --policy lerobot:DIR` tests and training); the tests import ldmg from src/.
 	$(LEROBOT_VENV)/bin/pip install --quiet '.[lerobot,bench]' 'pytest>=8'
 	$(LEROBOT_VENV)/bin/pip uninstall --quiet --yes ldmg
 	touch $@
 
 test-lerobot: $(LEROBOT_STAMP)
-	PYTHONPATH=src $(LEROBOT_VENV)/bin/python -m pytest tests/test_lerobot.py
+	PYTHONPATH=src $(LEROBOT_VENV)/bin/python -m pytest tests/integrations/test_lerobot.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# The type checker on the library, the harness and the integrations (files in pyproject.toml).
+typecheck: $(STAMP)
+	$(BIN)/mypy
 
 format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
 reproduce: $(STAMP)
-	$(BIN)/ldmg reproduce
+	$(BIN)/ldmg cubes reproduce
 
 ablation: $(STAMP)
-	$(BIN)/ldmg reproduce --ablation
+	$(BIN)/ldmg cubes reproduce --ablation
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info .pytest_cache .ruff_cache

@@ -1,102 +1,163 @@
-"""The package's shape, checked from the source: no import cycle between ldmg's parts (its
-top-level modules and subpackages), no private name imported across parts, the method side
-(guidance, scorers, sampler, schedule) importing nothing else of ldmg, and the harness
-importing no benchmark."""
+"""The package's shape, checked from the source at module level: no import cycle between any
+two modules (lazy imports inside functions included), no private name imported from another
+package, imports that run one way between the rooms (library <- models, training, harness <-
+integrations, benchmarks <- studies, bench <- cli), no ``python -m`` entry point outside the
+command tree, and ``import ldmg`` without side effects."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import ldmg
 
 ROOT = Path(ldmg.__file__).resolve().parent
-METHOD_SIDE = {"guidance", "scorers", "sampler", "schedule", "perturb"}
-BENCHMARKS = {"cubes", "calvin"}
+LIBRARY = {"ldmg", "guidance", "scorers", "sampler", "schedule", "perturb", "flow"}
+# room -> the rooms it may import (besides itself and the library)
+ALLOWED = {
+    "library": set(),
+    "models": set(),
+    "training": {"models"},
+    "harness": {"models"},
+    "integrations": {"models"},
+    "benchmarks": {"models", "training", "harness", "integrations"},
+    "studies": {"models", "training", "harness", "integrations", "benchmarks"},
+    "bench": {"models", "training", "harness", "integrations", "benchmarks", "studies"},
+    "cli": {"models", "training", "harness", "integrations", "benchmarks", "studies", "bench"},
+}
 
 
-def _part(module: str) -> str | None:
-    bits = module.split(".")
-    return bits[1] if len(bits) > 1 and bits[0] == "ldmg" else None
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in ROOT.rglob("*.py"):
+        parts = path.relative_to(ROOT.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        out[name] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _target(module: str, name: str) -> str:
+    """The module an ``from module import name`` loads: the submodule when there is one."""
+    return f"{module}.{name}" if f"{module}.{name}" in MODULES else module
 
 
 def _imports() -> list[tuple[str, str, str]]:
-    """(importing part, imported module, imported name or '') for every ldmg import."""
+    """(importing module, imported module, imported name or '') for every ldmg import."""
     rows = []
-    for path in ROOT.rglob("*.py"):
-        rel = path.relative_to(ROOT.parent).with_suffix("")
-        mod = ".".join(rel.parts)
-        if mod.endswith(".__init__"):
-            mod = mod[: -len(".__init__")]
-        me = _part(mod)
+    for me, path in MODULES.items():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                for a in node.names:
-                    rows.append((me, node.module, a.name))
+                if node.module.split(".")[0] == "ldmg":
+                    rows += [(me, _target(node.module, a.name), a.name) for a in node.names]
             elif isinstance(node, ast.Import):
-                for a in node.names:
-                    rows.append((me, a.name, ""))
-    return [(me, m, n) for me, m, n in rows if me is not None and m.split(".")[0] == "ldmg"]
+                rows += [(me, a.name, "") for a in node.names if a.name.split(".")[0] == "ldmg"]
+    return rows
 
 
-def _edges() -> dict[str, set[str]]:
-    edges: dict[str, set[str]] = {}
-    for me, mod, name in _imports():
-        other = _part(mod) or (
-            name if (ROOT / name).exists() or (ROOT / f"{name}.py").exists() else None
-        )
-        if other and other != me:
-            edges.setdefault(me, set()).add(other)
-    return edges
+def _room(module: str) -> str:
+    bits = module.split(".")
+    if len(bits) == 1 or bits[1] in LIBRARY:
+        return "library"
+    return bits[1] if bits[1] in ALLOWED else "cli"
 
 
-def test_no_import_cycle_between_parts():
-    edges = _edges()
+def _package(module: str) -> str:
+    return module if MODULES[module].name == "__init__.py" else module.rpartition(".")[0]
+
+
+def _find_cycle(edges: dict[str, set[str]]) -> list[str]:
     state: dict[str, int] = {}
-    cycle: list[str] = []
 
-    def visit(n: str, stack: list[str]) -> bool:
+    def visit(n: str, stack: list[str]) -> list[str]:
         state[n] = 1
         for m in sorted(edges.get(n, ())):
             if state.get(m) == 1:
-                cycle.extend([*stack[stack.index(m) :], m] if m in stack else [n, m])
-                return True
-            if state.get(m) is None and visit(m, [*stack, m]):
-                return True
+                return [*stack[stack.index(m) :], m]
+            if state.get(m) is None and (found := visit(m, [*stack, m])):
+                return found
         state[n] = 2
-        return False
+        return []
 
     for n in sorted(edges):
-        if state.get(n) is None and visit(n, [n]):
-            break
+        if state.get(n) is None and (found := visit(n, [n])):
+            return found
+    return []
+
+
+def test_the_checker_sees_a_cycle():
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _find_cycle({"a": {"b"}, "b": {"c"}}) == []
+
+
+def test_no_import_cycle_between_modules():
+    edges: dict[str, set[str]] = {}
+    for me, mod, _ in _imports():
+        if mod != me and mod in MODULES:
+            edges.setdefault(me, set()).add(mod)
+    cycle = _find_cycle(edges)
     assert not cycle, f"import cycle: {' -> '.join(cycle)}"
 
 
-def test_no_private_name_crosses_parts():
+def test_no_private_name_crosses_a_package():
     bad = []
     for me, mod, name in _imports():
-        other = _part(mod)
-        if other is None or other == me:
+        if mod not in MODULES or (_package(mod) == _package(me) and name.startswith("_")):
             continue
-        if any(b.startswith("_") and b != "__init__" for b in mod.split(".")) or (
-            name.startswith("_") and name != "__version__"
-        ):
+        private_module = any(b.startswith("_") for b in mod.split(".")[1:])
+        if private_module or (name.startswith("_") and name != "__version__"):
             bad.append(f"{me}: from {mod} import {name}")
     assert not bad, bad
 
 
-def test_method_side_imports_nothing_else_and_harness_no_benchmark():
-    edges = _edges()
-    for part in METHOD_SIDE:
-        assert edges.get(part, set()) <= METHOD_SIDE, (part, edges.get(part))
-    assert not edges.get("harness", set()) & BENCHMARKS, edges.get("harness")
-    for b in BENCHMARKS:
-        assert not edges.get(b, set()) & (BENCHMARKS - {b}), (b, edges.get(b))
+def test_imports_run_one_way_between_rooms():
+    bad = []
+    for me, mod, _ in _imports():
+        mine, theirs = _room(me), _room(mod)
+        if theirs in ("library", mine) or theirs in ALLOWED[mine]:
+            continue
+        bad.append(f"{me} ({mine}) imports {mod} ({theirs})")
+    assert not bad, bad
 
 
-def test_the_lerobot_integration_imports_only_the_method_side():
-    edges = _edges()
-    assert "lerobot" in {p.name for p in ROOT.iterdir()}, "src/ldmg/lerobot moved"
-    assert edges.get("lerobot", set()) <= METHOD_SIDE, edges.get("lerobot")
-    for part in (*METHOD_SIDE, "harness", "models", "training"):
-        assert "lerobot" not in edges.get(part, set()), part
+def test_no_benchmark_imports_another():
+    bad = [
+        (me, mod)
+        for me, mod, _ in _imports()
+        if _room(me) == _room(mod) == "benchmarks" and me.split(".")[2] != mod.split(".")[2]
+    ]
+    assert not bad, bad
+
+
+def test_no_module_entry_point_outside_the_command_tree():
+    found = [
+        name
+        for name, path in MODULES.items()
+        if name != "ldmg.cli" and '__name__ == "__main__"' in path.read_text()
+    ]
+    assert not found, f"python -m entry points outside `ldmg`: {found}"
+
+
+def test_import_ldmg_registers_nothing_with_gymnasium():
+    code = (
+        "import gymnasium as gym; before = set(gym.registry); import ldmg; "
+        "import ldmg.guidance, ldmg.sampler, ldmg.scorers; "
+        "print(sorted(set(gym.registry) - before))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    code = (
+        "import gymnasium as gym; import ldmg.benchmarks.cubetouch; "
+        "print('ldmg/CubeTouch-v0' in gym.registry)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "True", out.stderr
+
+
+def test_py_typed_ships():
+    assert (ROOT / "py.typed").is_file()

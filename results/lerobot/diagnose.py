@@ -9,10 +9,10 @@
 
 import numpy as np
 import torch
-
 from ldmg.cubes.data import load_split
 from ldmg.cubes.evaluation.lerobot_policy import load_lerobot_policy
 from ldmg.cubes.evaluation.rollout import EvalSettings, run_cell
+
 from ldmg.models.io import default_policy_path, load_policy
 
 torch.set_num_threads(1)

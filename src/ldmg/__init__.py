@@ -1,9 +1,10 @@
 """ldmg: steer a pretrained diffusion policy at inference time.
 
-The core (``ldmg.guidance``, ``ldmg.scorers``, ``ldmg.sampler``, ``ldmg.schedule``)
-needs only torch and diffusers. The CubeTouch benchmark lives in ``ldmg.cubes`` and
-needs the ``bench`` extra; its gymnasium id ``ldmg/CubeTouch-v0`` is registered here
-when gymnasium is installed (registration does not import pymunk).
+The library (``ldmg.guidance``, ``ldmg.scorers``, ``ldmg.sampler``, ``ldmg.schedule``,
+``ldmg.perturb``) needs only torch and diffusers. The benchmarks live in ``ldmg.benchmarks``
+(the ``bench`` and ``calvin`` extras), the studies in ``ldmg.studies``, speed measurements in
+``ldmg.bench``, LeRobot in ``ldmg.integrations.lerobot``. Importing ``ldmg`` has no side
+effects: the gymnasium ids are registered when their benchmark package is imported.
 """
 
 from ldmg.guidance import RULES, additive, ldmg, perp_neg, positive
@@ -27,14 +28,3 @@ __all__ = [
     "perp_neg",
     "positive",
 ]
-
-
-def _register() -> None:
-    try:
-        from ldmg.cubes import register_envs
-    except ImportError:  # the bench extra is not installed
-        return
-    register_envs()
-
-
-_register()

@@ -7,6 +7,7 @@ classifier and the guided sampler always agree on ``alpha_bar_k``.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 from diffusers import DDIMScheduler, DDPMScheduler
 
@@ -62,7 +63,7 @@ class NoiseScheduleConfig:
 
     def ddim(self) -> DDIMScheduler:
         """The sampling scheduler, with its inference timesteps already set."""
-        sched = DDIMScheduler(
+        sched: Any = DDIMScheduler(
             num_train_timesteps=self.num_train_timesteps,
             beta_schedule=self.beta_schedule,
             clip_sample=self.clip_sample,

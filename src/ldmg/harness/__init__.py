@@ -5,7 +5,7 @@ runner (:mod:`~ldmg.harness.cells`), executors (:mod:`~ldmg.harness.executors`),
 benchmark registry and the CLI conventions (:mod:`~ldmg.harness.cli`).
 
 It imports the method side (``ldmg.guidance``, ``ldmg.sampler``, ``ldmg.scorers``) and no
-benchmark; benchmarks (``ldmg.cubes``, ...) import it.
+benchmark; benchmarks (``ldmg.benchmarks.cubetouch``, ...) import it.
 """
 
 from ldmg.harness.results import CellResult, environment_info, write_results

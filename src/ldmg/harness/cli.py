@@ -8,7 +8,7 @@ field and the allowed range) is that line. Programming errors keep their traceba
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, KeyError)
@@ -235,10 +235,13 @@ def option_value(argv: list[str], flag: str) -> str | None:
     return getattr(known, flag.lstrip("-").replace("-", "_"))
 
 
-def module_main(
-    prog: str, parse: Callable[[list[str]], Any], run: Callable[[Any], Any], argv: Any = None
+def command_main(
+    argv: Sequence[str] | None,
+    prog: str,
+    parse: Callable[[list[str], str], Any],
+    run: Callable[[Any], Any],
 ) -> int:
-    """The entry point of a ``python -m`` command: ``run(parse(argv))`` (``sys.argv[1:]``
+    """Every command's ``main(argv, prog)``: ``run(parse(argv, prog))`` (``sys.argv[1:]``
     when ``argv`` is None), user errors one line and status 2 (:func:`run_command`)."""
     args = sys.argv[1:] if argv is None else list(argv)
-    return run_command(prog, lambda: run(parse(args)))
+    return run_command(prog, lambda: run(parse(args, prog)))

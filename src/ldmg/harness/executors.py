@@ -135,7 +135,8 @@ class RayExecutor:
         items = list(items)
         if keys is not None and len(keys) != len(items):
             raise ValueError(f"keys must hold {len(items)} names, got {len(keys)}")
-        ray, queue, pending = self._ray, deque(range(len(items))), {}
+        ray, queue = self._ray, deque(range(len(items)))
+        pending: dict[Any, int] = {}
         try:
             while queue or pending:
                 while queue and len(pending) < self.workers:

@@ -166,7 +166,7 @@ def run_episodes(
         gen = torch.Generator().manual_seed(int(noise))  # the sampler's noise, per group
         env = env_factory(len(local))
         names = env.outcome_names
-        opts = None if options is None else [options[i] for i in local]
+        opts = None if options is None else [options[int(i)] for i in local]
         first = env.reset([episode_seed(seed, ids_all[i]) for i in local], opts)
         hist = np.repeat(first[:, None], obs_horizon, axis=1).astype(np.float32)  # (n, To, Do)
         all_rows = np.arange(len(local))

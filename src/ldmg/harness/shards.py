@@ -163,8 +163,12 @@ def read_replay_store(path: str | os.PathLike[str]) -> dict[str, Any]:
     import zarr
 
     root = zarr.open_group(os.fspath(path), mode="r")
+    data, meta = (
+        zarr.open_group(root.store, path="data", mode="r"),
+        zarr.open_group(root.store, path="meta", mode="r"),
+    )
     return {
-        "data": {k: np.asarray(a[:]) for k, a in root["data"].arrays()},
-        "meta": {k: np.asarray(a[:]) for k, a in root["meta"].arrays()},
+        "data": {k: np.asarray(a[:]) for k, a in data.arrays()},
+        "meta": {k: np.asarray(a[:]) for k, a in meta.arrays()},
         "attrs": dict(root.attrs),
     }

@@ -21,10 +21,10 @@ class TrainCommon:
     num_threads: torch CPU threads.
     protocol: the name of the protocol preset the config was built from (``--protocol``;
         None: none named). A record only: the protocol's choices are the model config's
-        fields (see :mod:`ldmg.cubes.protocol`).
+        fields (see :mod:`ldmg.benchmarks.cubetouch.data.protocol`).
     """
 
-    # The comments after the fields are ``ldmg train``'s help text (tyro reads them).
+    # The comments after the fields are ``ldmg cubes train``'s help text (tyro reads them).
     data: str = "data/cubes.zarr"
     """the CubeTouch zarr store"""
     out: str = "runs/run"

@@ -3,7 +3,7 @@ CubeTouch store, batches as tensors, and the observation range the normaliser is
 
 A *windows* object is anything with ``len()`` and a vectorised ``gather(idx)`` returning a
 dict of numpy arrays with at least ``obs`` (B, To, Do), ``action`` (B, T, Da) and ``label``
-(B,), as :class:`ldmg.cubes.data.CubeWindows` does.
+(B,), as :class:`ldmg.benchmarks.cubetouch.data.store.CubeWindows` does.
 """
 
 from __future__ import annotations

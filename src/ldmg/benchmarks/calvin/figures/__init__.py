@@ -1,0 +1,1 @@
+"""CALVIN figures: the picture of scripted play data (``show``)."""

@@ -1,0 +1,1 @@
+"""CALVIN's own model: the image phi (an autoencoder on rendered frames, ``image_phi``)."""

@@ -1,0 +1,322 @@
+"""``ldmg cubes eval``: arrival rates of guidance methods on layouts, with Wilson 95% CIs.
+
+Writes DIR/results.json (every setting, the checkpoints' hashes, per-cell counts, rates
+and intervals) and DIR/table.md (the paper's Table I layout).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from ldmg.benchmarks.cubetouch.data.protocol import get_protocol
+from ldmg.benchmarks.cubetouch.evaluation.models import load_models
+from ldmg.benchmarks.cubetouch.evaluation.rollout import (
+    METHODS,
+    STRATEGY_METHODS,
+    EvalSettings,
+    run_cell,
+    run_cell_spec,
+)
+from ldmg.benchmarks.cubetouch.scorers.latent.options import ScorerOptions, build_scorer_factory
+from ldmg.benchmarks.cubetouch.scorers.oracle import OracleConfig, OracleScorerFactory
+from ldmg.benchmarks.cubetouch.sim.layouts import Layout, get_layout
+from ldmg.harness.cells import Cell, run_cells
+from ldmg.harness.cli import (
+    CliError,
+    from_dict,
+    option_value,
+    parse_typed,
+    read_config_arg,
+    to_jsonable,
+)
+from ldmg.harness.executors import ExecutorOptions
+from ldmg.harness.results import (
+    environment_info,
+    format_table,
+    table_caption,
+    write_results,
+)
+from ldmg.integrations.lerobot.eval_policy import is_lerobot_spec, resolved_spec
+
+# ``--config`` files written before the executor flags moved into ExecutorOptions hold them
+# at the top level.
+EXECUTION_KEYS = ("executor", "workers", "address")
+
+
+@dataclass(frozen=True)
+class OracleOptions:
+    """The oracle scorer (with --scorer oracle; --variant applies too)."""
+
+    temperature: float = OracleConfig.temperature
+    """px per unit of distance"""
+    oracle_chunk: Literal["direct", "x0_hat"] = OracleConfig.chunk
+    """score the chunk as if clean (direct) or the denoiser's estimate x0_hat"""
+    oracle_clip: Literal["hard", "smooth", "straight_through"] = OracleConfig.clip
+
+    def config(self, variant: str | None, n_action_steps: int | None) -> OracleConfig:
+        return OracleConfig(
+            variant=variant or OracleConfig.variant,
+            temperature=self.temperature,
+            chunk=self.oracle_chunk,
+            clip=self.oracle_clip,
+            n_action_steps=n_action_steps,
+        )
+
+    def __post_init__(self) -> None:
+        self.config(None, None)  # validates temperature, chunk and clip
+
+
+@dataclass(frozen=True)
+class EvalCommand:
+    """Evaluate guidance rules on layouts: arrival rates with Wilson 95% CIs. Writes
+    OUT/results.json and OUT/table.md. --config FILE.json supplies any option (the shape
+    of results.json's config["cli"]); flags given as well override it."""
+
+    layout: Annotated[tuple[str, ...], tyro.conf.UseAppendAction]
+    """a built-in layout or a layout JSON file; repeat for several"""
+    out: Path
+    """output directory"""
+    methods: str = "none,additive,perp_neg,ldmg"
+    """comma-separated guidance rules: none, additive, perp_neg, ldmg, ..."""
+    runs: int = 50
+    """episodes per cell"""
+    seed: int = 0
+    policy: Path | None = None
+    """policy checkpoint directory (default: the bundled one), or lerobot:DIR for a LeRobot
+    DiffusionPolicy checkpoint (needs the lerobot extra)"""
+    classifier: Path | None = None
+    """classifier checkpoint directory (default: the bundled one)"""
+    protocol: Literal["dynaguide", "ldmg"] = "ldmg"
+    """the protocol whose evaluation choices apply (scale, negatives, contact timing, layout
+    draws; see docs/cubes.md); the defaults shown with --protocol P --help are P's; the
+    single flags override them"""
+    settings: EvalSettings = field(default_factory=EvalSettings)
+    scorer: ScorerOptions = field(default_factory=ScorerOptions)
+    oracle: OracleOptions = field(default_factory=OracleOptions)
+    diagnostics: bool = False
+    """also save per-denoiser-call diagnostics to OUT/diagnostics.npz"""
+    threads: int = 0
+    """torch threads (0: torch's default)"""
+    progress: bool = True
+    """show progress bars"""
+    config: Path | None = None
+    """a JSON file of these options (flags given as well override it)"""
+    execution: ExecutorOptions = field(default_factory=ExecutorOptions)
+    """where the cells run (--executor ray: the classifier scorer, without --diagnostics)"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.methods, str):
+            methods = self.method_list
+            bad = [m for m in methods if m not in METHODS]
+            if bad or not methods:
+                raise ValueError(f"methods: unknown {bad}; choose from {', '.join(METHODS)}")
+        if isinstance(self.runs, int) and self.runs < 1:
+            raise ValueError(f"runs must be >= 1, got {self.runs}")
+        if isinstance(self.threads, int) and self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+
+    @property
+    def method_list(self) -> list[str]:
+        return [m.strip() for m in self.methods.split(",") if m.strip()]
+
+
+PROG = "ldmg cubes eval"
+
+
+def parse(argv: list[str], prog: str = PROG) -> EvalCommand:
+    """``ldmg cubes eval``'s options from ``argv`` (and ``--config``). The protocol (a flag or the
+    file's) picks the defaults of the settings it decides (scale, negatives, contact, layout
+    draws); a file's or a flag's value overrides them."""
+    data, path = read_config_arg(argv)
+    data = dict(data)
+    moved = {k: data.pop(k) for k in EXECUTION_KEYS if k in data}  # files written before
+    if moved:  # the executor flags moved into ExecutorOptions
+        data["execution"] = {**moved, **data.get("execution", {})}
+    protocol = option_value(argv, "--protocol") or data.get("protocol", "ldmg")
+    try:
+        get_protocol(protocol)
+    except (KeyError, ValueError):
+        protocol = "ldmg"  # tyro names the bad choice
+    base = EvalCommand(
+        layout=tyro.MISSING,
+        out=tyro.MISSING,
+        settings=EvalSettings.for_protocol(protocol),
+    )
+    default = from_dict(base, data, f"--config {path}")
+    return parse_typed(EvalCommand, argv, prog, default=default)
+
+
+def run_eval(
+    layouts: list[str | Layout],
+    methods: list[str],
+    runs: int,
+    seed: int,
+    settings: EvalSettings,
+    policy: Any,
+    classifier: Any,
+    progress: bool = True,
+    diagnostics: bool = False,
+    scorer_factory: Any = None,
+) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """Run every (layout, method) cell. Returns the cell dicts and flattened diagnostics
+    keyed "layout/method/column"."""
+    cells, diag = [], {}
+    for lay in layouts:
+        for m in methods:
+            res = run_cell(
+                policy,
+                classifier,
+                lay,
+                m,
+                runs,
+                seed,
+                settings,
+                progress=progress,
+                collect_diagnostics=diagnostics,
+                scorer_factory=scorer_factory,
+            )
+            d = res.to_dict()
+            cells.append(d)
+            rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
+            print(f"{res.layout:>16s} {m:>12s}: {rates}  ({res.wall_s:.1f} s)", flush=True)
+            if res.diagnostics:
+                for k, v in res.diagnostics.items():
+                    diag[f"{res.layout}/{m}/{k}"] = v
+    return cells, diag
+
+
+def _policy_spec(policy: Path | None) -> str | None:
+    """A cell spec's "policy": the checkpoint directory made absolute (``lerobot:DIR``'s DIR
+    for a LeRobot checkpoint), None for the shipped one."""
+    if policy is None:
+        return None
+    if is_lerobot_spec(policy):
+        return resolved_spec(policy)
+    return str(policy.resolve())
+
+
+def _check_lerobot(cmd: EvalCommand, methods: list[str]) -> None:
+    """``--policy lerobot:DIR`` runs the guidance rules with the classifier scorer."""
+    strategies = [m for m in methods if m in STRATEGY_METHODS]
+    if strategies:
+        raise CliError(
+            f"--policy lerobot:DIR: runs the guidance rules only, not {', '.join(strategies)}"
+        )
+    if cmd.scorer.scorer != "classifier":
+        raise CliError("--policy lerobot:DIR: runs with --scorer classifier only")
+    if cmd.diagnostics:
+        raise CliError("--policy lerobot:DIR: --diagnostics are not recorded")
+
+
+def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[dict]:
+    """Every (layout, method) cell as a Ray task (:func:`run_cell_spec`); finished cells are
+    kept in OUT/cells/, so a killed run resumes. Same results as the local executor."""
+    if cmd.scorer.scorer != "classifier" or cmd.diagnostics:
+        raise CliError("--executor ray: runs the classifier scorer without --diagnostics only")
+    settings = cmd.settings.to_dict()
+    cells = [
+        Cell(
+            f"{name}__{m}",
+            {
+                "layout": str(lay),
+                "method": m,
+                "runs": cmd.runs,
+                "seed": cmd.seed,
+                "settings": settings,
+                "policy": _policy_spec(cmd.policy),
+                "classifier": None if cmd.classifier is None else str(cmd.classifier.resolve()),
+            },
+        )
+        for lay, name in zip(cmd.layout, names, strict=True)
+        for m in methods
+    ]
+    by_key = {c.key: c for c in cells}
+
+    def same(d: dict, c: Cell) -> bool:
+        return d.get("spec") == by_key[c.key].spec
+
+    def show(c: Cell, d: dict) -> None:
+        rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
+        print(f"{d['layout']:>16s} {d['method']:>12s}: {rates}  ({d['wall_s']:.1f} s)", flush=True)
+
+    with cmd.execution.open(max(1, cmd.threads)) as ex:
+        done, _ = run_cells(cells, run_cell_spec, cmd.out, same=same, executor=ex, on_done=show)
+    return done
+
+
+def run(cmd: EvalCommand) -> int:
+    methods = cmd.method_list
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
+    layouts = [get_layout(lay) for lay in cmd.layout]
+    names = [lay.name for lay in layouts]
+    if len(set(names)) != len(names):
+        raise CliError(f"--layout: two layouts share a name {names}; give each file its own name")
+    settings = cmd.settings
+    if is_lerobot_spec(cmd.policy):
+        _check_lerobot(cmd, methods)
+    policy, classifier, ckpts = load_models(cmd.policy, cmd.classifier)
+    if is_lerobot_spec(cmd.policy):
+        policy.check_classifier(classifier)
+    factory = build_scorer_factory(cmd.scorer)  # None for --scorer classifier and oracle
+    if cmd.scorer.scorer == "oracle":
+        oracle = cmd.oracle.config(cmd.scorer.variant, settings.n_action_steps)
+        factory = OracleScorerFactory(policy, oracle)
+    config = {
+        "command": "ldmg cubes eval",
+        "layouts": [lay.to_dict() for lay in layouts],
+        "methods": methods,
+        "runs": cmd.runs,
+        "seed": cmd.seed,
+        "protocol": get_protocol(cmd.protocol).to_dict(),
+        "settings": settings.to_dict(),
+        "schedule": policy.config.schedule.to_dict(),
+        "n_action_steps": settings.n_action_steps or policy.config.n_action_steps,
+        "checkpoints": ckpts,
+        "environment": environment_info(),
+        "cli": to_jsonable(cmd, skip=("config",)),  # ldmg cubes eval --config reads this back
+    }
+    if cmd.execution.executor == "ray":
+        cells, diag = _run_on_ray(cmd, methods, [lay.name for lay in layouts]), {}
+    else:
+        cells, diag = run_eval(
+            layouts,
+            methods,
+            cmd.runs,
+            cmd.seed,
+            settings,
+            policy,
+            classifier,
+            cmd.progress,
+            cmd.diagnostics,
+            scorer_factory=factory,
+        )
+    config["scorer"] = factory.info if factory is not None else {"kind": "classifier"}
+    cmd.out.mkdir(parents=True, exist_ok=True)
+    write_results(cmd.out / "results.json", config, cells)
+    names = [lay.name for lay in layouts]
+    text = (
+        f"{table_caption(names, cells)}\n\n{format_table(cells, names, methods)}\n\n"
+        f"With Wilson 95% intervals:\n\n{format_table(cells, names, methods, True)}\n\n"
+        f"{table_caption(names, cells, touching=True)} (DynaGuide's analysis)\n\n"
+        f"{format_table(cells, names, methods, True, touching=True)}\n"
+    )
+    (cmd.out / "table.md").write_text(text)
+    if diag:
+        np.savez_compressed(cmd.out / "diagnostics.npz", **diag)
+    print(text)
+    return 0
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    """``ldmg cubes eval``: parse ``argv`` (``sys.argv[1:]`` when None) and run it; a user error
+    is one line on stderr and exit status 2."""
+    from ldmg.harness.cli import command_main
+
+    return command_main(argv, prog, parse, run)

@@ -1,0 +1,3 @@
+"""The CubeTouch simulation: scene constants, the gymnasium env (pymunk), the batched vector
+backend, layouts and the offscreen renderer.
+"""

@@ -1,0 +1,3 @@
+"""Integrations with other robot-learning stacks (each needs its own extra): LeRobot
+(:mod:`~ldmg.integrations.lerobot`).
+"""

@@ -1,0 +1,26 @@
+"""Steer a LeRobot ``DiffusionPolicy`` with any ldmg scorer and rule.
+
+The ``lerobot`` extra (Python >= 3.12) installs LeRobot. Nothing here imports lerobot when
+this package is imported: :func:`steer` works on the policy object it is given, and only
+:func:`action_unnormalizer` and :func:`load_policy` import lerobot, when called. The
+integration reuses the method side only (``ldmg.sampler``'s eq. 2, window, rule direction
+and renoise).
+"""
+
+from ldmg.integrations.lerobot.steer import (
+    ActionUnitsScorer,
+    LeRobotCond,
+    Steering,
+    action_unnormalizer,
+    load_policy,
+    steer,
+)
+
+__all__ = [
+    "ActionUnitsScorer",
+    "LeRobotCond",
+    "Steering",
+    "action_unnormalizer",
+    "load_policy",
+    "steer",
+]
