@@ -14,13 +14,20 @@ Shapes (B: batch, J: obstacles, D: flattened action chunk, e.g. 16 x 2 = 32):
 No rule touches a model or an environment; all work on any dtype and device.
 The defaults are the paper's equations read literally; the other options are the
 readings the paper leaves open (see the README's ablation).
+
+Each registered rule is also a small frozen dataclass carrying its own options
+(:class:`Positive`, :class:`Additive`, :class:`PerpNeg`, :class:`LDMG`, :class:`LDMGInflow`,
+:class:`DNG`), built by name with :func:`make_rule` (an option the rule does not take is a
+ValueError) and called as ``rule(f, dist, dist_grad, posterior) -> g``; the objects call the
+pure functions below. :func:`apply_rule` and :class:`Rule` keep the flat
+``(negatives, rho)`` dispatch of :class:`ldmg.GuidanceConfig`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import asdict, dataclass, fields
+from typing import Any, ClassVar, Literal, overload
 
 import torch
 from torch import Tensor
@@ -230,23 +237,228 @@ def cosine(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1)).clamp_min(tiny)
 
 
-# A rule maps (f (B, D), dist (B, J), dist_grad (B, J, D)) and the options that some rules
-# read (``negatives``, ``rho``; ``posterior`` (B, J) for the rules that need it) to g (B, D).
+# -- rules as objects ------------------------------------------------------------------------
+
+NEGATIVES: tuple[str, ...] = ("logsumexp", "mean")
+
+
+def check_negatives(value: object, where: str = "") -> None:
+    """ValueError naming the field unless ``value`` is one of :data:`NEGATIVES`."""
+    if value not in NEGATIVES:
+        raise ValueError(f"negatives must be 'logsumexp' or 'mean', got {value!r}{where}")
+
+
+def check_rho(value: float, where: str = "") -> None:
+    """ValueError naming the field unless ``value`` is finite and > 0 (eq. 5's exponent)."""
+    if not (value > 0 and value < float("inf")):
+        raise ValueError(f"rho must be finite and > 0, got {value}{where}")
+
+
+@dataclass(frozen=True)
+class GuidanceRule:
+    """A guidance rule with its options: a small frozen dataclass, callable as
+    ``rule(f (B, D), dist (B, J), dist_grad (B, J, D), posterior (B, J) | None) -> g (B, D)``.
+
+    Each subclass's dataclass fields are the options it takes (validated at construction);
+    ``name`` is its registry name, ``needs_posterior`` says whether it reads ``posterior``
+    (the other rules ignore it). The rules call the pure functions of this module.
+    """
+
+    name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+    needs_posterior: ClassVar[bool] = False
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        raise NotImplementedError
+
+    @classmethod
+    def options(cls) -> tuple[str, ...]:
+        """The names of the options this rule takes (its dataclass fields)."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_flat(cls, negatives: str = "logsumexp", rho: float = 0.5) -> GuidanceRule:
+        """The rule built from the flat options every :class:`ldmg.GuidanceConfig` carries,
+        keeping those this rule takes (an option it does not take is not passed to it)."""
+        flat = {"negatives": negatives, "rho": rho}
+        return cls(**{k: flat[k] for k in cls.options() if k in flat})
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"rule": name, **options}``."""
+        return {"rule": self.name, **asdict(self)}
+
+
+def _where(rule: str) -> str:
+    return f" (rule {rule!r})"
+
+
+@dataclass(frozen=True)
+class Positive(GuidanceRule):
+    """g = f: positive-only guidance, the baseline that ignores obstacles. No options."""
+
+    name: ClassVar[str] = "positive"
+    summary: ClassVar[str] = "f alone (ignores obstacles)"
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return positive(f)
+
+
+@dataclass(frozen=True)
+class Additive(GuidanceRule):
+    """g = f + f-, DynaGuide's sum (eq. 1); ``negatives`` weights f- (:func:`negative_flow`)."""
+
+    name: ClassVar[str] = "additive"
+    summary: ClassVar[str] = "f + f-, DynaGuide's sum (eq. 1)"
+    negatives: Negatives = "logsumexp"
+
+    def __post_init__(self) -> None:
+        check_negatives(self.negatives, _where(self.name))
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return additive(f, dist, dist_grad, self.negatives)
+
+
+@dataclass(frozen=True)
+class PerpNeg(GuidanceRule):
+    """g = f + the part of f- orthogonal to f (Perp-Neg); ``negatives`` weights f-."""
+
+    name: ClassVar[str] = "perp_neg"
+    summary: ClassVar[str] = "f + the part of f- orthogonal to f"
+    negatives: Negatives = "logsumexp"
+
+    def __post_init__(self) -> None:
+        check_negatives(self.negatives, _where(self.name))
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return perp_neg(f, dist, dist_grad, self.negatives)
+
+
+@dataclass(frozen=True)
+class LDMG(GuidanceRule):
+    """g = M_1 ... M_J f, LDMG (eqs. 4-8); ``rho`` is eq. 5's exponent."""
+
+    name: ClassVar[str] = "ldmg"
+    summary: ClassVar[str] = "M_1 ... M_J f, one modulation matrix per obstacle (eqs. 4-8)"
+    rho: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_rho(self.rho, _where(self.name))
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return ldmg(f, dist, dist_grad, self.rho)
+
+
+@dataclass(frozen=True)
+class LDMGInflow(GuidanceRule):
+    """LDMG compressing only flow toward an obstacle (``ldmg(..., inflow_only=True)``)."""
+
+    name: ClassVar[str] = "ldmg_inflow"
+    summary: ClassVar[str] = "LDMG compressing only flow toward an obstacle (tail effect)"
+    rho: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_rho(self.rho, _where(self.name))
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return ldmg(f, dist, dist_grad, self.rho, inflow_only=True)
+
+
+@dataclass(frozen=True)
+class DNG(GuidanceRule):
+    """Dynamic Negative Guidance with the attractive flow (:func:`dng`); reads the
+    scorer's posterior (B, J). No options."""
+
+    name: ClassVar[str] = "dng"
+    summary: ClassVar[str] = (
+        "f + sum_j p_j/(1-p_j) grad d_j, Dynamic Negative Guidance (needs the posterior)"
+    )
+    needs_posterior: ClassVar[bool] = True
+
+    def __call__(
+        self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+    ) -> Tensor:
+        return dng(f, dist, dist_grad, posterior)
+
+
+# A rule function for :func:`register_rule`: ``fn(f, dist, dist_grad, *, negatives, rho)``
+# (and ``posterior`` for the rules that need it) -> g (B, D).
 RuleFn = Callable[..., Tensor]
+
+
+def _function_rule(
+    name: str, fn: RuleFn, summary: str, needs_posterior: bool
+) -> type[GuidanceRule]:
+    """A rule class around a rule function: it takes the options ``negatives`` and ``rho``,
+    which the function receives as keywords (with ``posterior`` if it needs it)."""
+
+    @dataclass(frozen=True)
+    class FunctionRule(GuidanceRule):
+        negatives: Negatives = "logsumexp"
+        rho: float = 0.5
+
+        def __post_init__(self) -> None:
+            check_negatives(self.negatives, _where(self.name))
+            check_rho(self.rho, _where(self.name))
+
+        def __call__(
+            self, f: Tensor, dist: Tensor, dist_grad: Tensor, posterior: Tensor | None = None
+        ) -> Tensor:
+            if self.needs_posterior:
+                return fn(
+                    f, dist, dist_grad, negatives=self.negatives, rho=self.rho, posterior=posterior
+                )
+            return fn(f, dist, dist_grad, negatives=self.negatives, rho=self.rho)
+
+    FunctionRule.name = name
+    FunctionRule.summary = summary
+    FunctionRule.needs_posterior = needs_posterior
+    FunctionRule.function = fn  # type: ignore[attr-defined]
+    FunctionRule.__name__ = FunctionRule.__qualname__ = f"FunctionRule_{name}"
+    return FunctionRule
 
 
 @dataclass(frozen=True)
 class Rule:
-    """One guidance rule of the registry: its name, function and a one-line summary.
+    """A registry entry: a rule's name and its class (:class:`GuidanceRule` subclass).
 
-    ``needs_posterior``: the rule also reads the scorer's posterior (B, J), which is then
-    passed to ``fn`` as the keyword ``posterior`` (possibly None); other rules never see it.
+    ``make(**options)`` builds the rule object (options it does not take raise ValueError);
+    calling the entry with the flat options, ``entry(f, dist, dist_grad, negatives, rho,
+    posterior)``, builds it with :meth:`GuidanceRule.from_flat` and applies it, (B, D).
     """
 
     name: str
-    fn: RuleFn
-    summary: str
-    needs_posterior: bool = False
+    cls: type[GuidanceRule]
+
+    @property
+    def summary(self) -> str:
+        return self.cls.summary
+
+    @property
+    def needs_posterior(self) -> bool:
+        return self.cls.needs_posterior
+
+    def make(self, **options: Any) -> GuidanceRule:
+        """The rule object with these options (ValueError naming any it does not take)."""
+        accepted = self.cls.options()
+        unknown = [k for k in options if k not in accepted]
+        if unknown:
+            takes = ", ".join(accepted) if accepted else "no options"
+            raise ValueError(
+                f"rule {self.name!r} takes no option {unknown[0]!r}; it accepts: {takes}"
+            )
+        return self.cls(**options)
 
     def __call__(
         self,
@@ -257,40 +469,85 @@ class Rule:
         rho: float = 0.5,
         posterior: Tensor | None = None,
     ) -> Tensor:
-        if self.needs_posterior:
-            return self.fn(f, dist, dist_grad, negatives=negatives, rho=rho, posterior=posterior)
-        return self.fn(f, dist, dist_grad, negatives=negatives, rho=rho)
+        return self.cls.from_flat(negatives, rho)(f, dist, dist_grad, posterior)
 
 
-_REGISTRY: dict[str, Rule] = {}
+# The one registry: name -> rule class, in registration order.
+_REGISTRY: dict[str, type[GuidanceRule]] = {}
 
 
-def register_rule(name: str, fn: RuleFn, summary: str, *, needs_posterior: bool = False) -> Rule:
-    """Add a rule under ``name``; ``fn(f, dist, dist_grad, *, negatives, rho) -> g``
-    (with ``needs_posterior``: ``fn(..., *, negatives, rho, posterior)``).
+def register_rule(
+    name: str,
+    rule: type[GuidanceRule] | RuleFn,
+    summary: str = "",
+    *,
+    needs_posterior: bool = False,
+) -> Rule:
+    """Add a rule under ``name``: a :class:`GuidanceRule` subclass whose ``name`` is
+    ``name`` (its ``summary`` and ``needs_posterior`` are the class's), or a rule function
+    ``fn(f, dist, dist_grad, *, negatives, rho) -> g`` (with ``needs_posterior``:
+    ``fn(..., *, negatives, rho, posterior)``), wrapped in a class taking those two options.
 
     The sampler, the CLIs and the benchmarks take their rule lists from here, so a rule
-    registered before they are built is usable everywhere. Re-registering the same
-    function is a no-op; another function under a taken name raises ValueError.
+    registered before they are built is usable everywhere. Re-registering the same class or
+    function is a no-op; another under a taken name raises ValueError.
     """
     if not name.isidentifier() or name == "none":
         raise ValueError(f"rule name must be an identifier other than 'none', got {name!r}")
     have = _REGISTRY.get(name)
-    if have is not None and have.fn is not fn:
-        raise ValueError(f"rule {name!r} is already registered")
-    rule = Rule(name, fn, summary, needs_posterior)
-    _REGISTRY[name] = rule
-    return rule
+    if isinstance(rule, type) and issubclass(rule, GuidanceRule):
+        if rule.name != name:
+            raise ValueError(f"rule class {rule.__name__} is named {rule.name!r}, not {name!r}")
+        if have is not None and have is not rule:
+            raise ValueError(f"rule {name!r} is already registered")
+        cls = rule
+    elif callable(rule):
+        if have is not None:
+            if getattr(have, "function", None) is not rule:
+                raise ValueError(f"rule {name!r} is already registered")
+            return Rule(name, have)
+        cls = _function_rule(name, rule, summary, needs_posterior)
+    else:
+        raise ValueError(f"rule must be a GuidanceRule subclass or a function, got {rule!r}")
+    _REGISTRY[name] = cls
+    return Rule(name, cls)
 
 
 def get_rule(name: str) -> Rule:
     """The registered rule ``name`` (ValueError listing the known rules otherwise)."""
     try:
-        return _REGISTRY[name]
+        return Rule(name, _REGISTRY[name])
     except KeyError:
         raise ValueError(
             f"rule must be one of {rule_names(with_posterior=True)}, got {name!r}"
         ) from None
+
+
+def rule_class(name: RuleName | str) -> type[GuidanceRule]:
+    """The class registered under ``name`` (ValueError listing the known rules otherwise)."""
+    return get_rule(name).cls
+
+
+@overload
+def make_rule(name: Literal["positive"]) -> Positive: ...
+@overload
+def make_rule(name: Literal["additive"], *, negatives: Negatives = ...) -> Additive: ...
+@overload
+def make_rule(name: Literal["perp_neg"], *, negatives: Negatives = ...) -> PerpNeg: ...
+@overload
+def make_rule(name: Literal["ldmg"], *, rho: float = ...) -> LDMG: ...
+@overload
+def make_rule(name: Literal["ldmg_inflow"], *, rho: float = ...) -> LDMGInflow: ...
+@overload
+def make_rule(name: Literal["dng"]) -> DNG: ...
+@overload
+def make_rule(name: str, **options: Any) -> GuidanceRule: ...
+def make_rule(name: str, **options: Any) -> GuidanceRule:
+    """The rule object registered as ``name`` with ``options``, e.g.
+    ``make_rule("ldmg", rho=0.5)``; an unknown name or an option the rule does not take
+    raises ValueError (``make_rule("additive", rho=0.3)`` names rho, additive and
+    ``negatives``, the one option additive accepts)."""
+    return get_rule(name).make(**options)
 
 
 def rule_names(with_none: bool = False, with_posterior: bool = False) -> tuple[str, ...]:
@@ -300,38 +557,13 @@ def rule_names(with_none: bool = False, with_posterior: bool = False) -> tuple[s
     the rule benchmarks and the ablations call; ``with_posterior`` adds the rules that
     also need the scorer's posterior (dng), which any scorer-driven caller can run.
     """
-    names = tuple(n for n, r in _REGISTRY.items() if with_posterior or not r.needs_posterior)
+    names = tuple(n for n, c in _REGISTRY.items() if with_posterior or not c.needs_posterior)
     return (("none",) if with_none else ()) + names
 
 
-register_rule("positive", lambda f, d, g, **_: positive(f), "f alone (ignores obstacles)")
-register_rule(
-    "additive",
-    lambda f, d, g, negatives="logsumexp", **_: additive(f, d, g, negatives),
-    "f + f-, DynaGuide's sum (eq. 1)",
-)
-register_rule(
-    "perp_neg",
-    lambda f, d, g, negatives="logsumexp", **_: perp_neg(f, d, g, negatives),
-    "f + the part of f- orthogonal to f",
-)
-register_rule(
-    "ldmg",
-    lambda f, d, g, rho=0.5, **_: ldmg(f, d, g, rho),
-    "M_1 ... M_J f, one modulation matrix per obstacle (eqs. 4-8)",
-)
-register_rule(
-    "ldmg_inflow",
-    lambda f, d, g, rho=0.5, **_: ldmg(f, d, g, rho, inflow_only=True),
-    "LDMG compressing only flow toward an obstacle (tail effect)",
-)
-
-register_rule(
-    "dng",
-    lambda f, d, g, posterior=None, **_: dng(f, d, g, posterior),
-    "f + sum_j p_j/(1-p_j) grad d_j, Dynamic Negative Guidance (needs the posterior)",
-    needs_posterior=True,
-)
+for _cls in (Positive, Additive, PerpNeg, LDMG, LDMGInflow, DNG):
+    register_rule(_cls.name, _cls)
+del _cls
 
 # The built-in rules that need no posterior, with "none" (no guidance) first;
 # ``rule_names()`` also lists rules registered later.
@@ -347,7 +579,8 @@ def apply_rule(
     rho: float = 0.5,
     posterior: Tensor | None = None,
 ) -> Tensor:
-    """Dispatch by name through the registry (any rule but ``none``). Returns g, (B, D).
+    """Dispatch by name with the flat options (any rule but ``none``). Returns g, (B, D).
 
-    ``posterior`` (B, J) reaches only the rules that need it (see :class:`Rule`)."""
+    The rule object is :meth:`GuidanceRule.from_flat` (``negatives`` reaches the rules that
+    take it, ``rho`` likewise); ``posterior`` (B, J) reaches only the rules that need it."""
     return get_rule(rule)(f, dist, dist_grad, negatives, rho, posterior)

@@ -49,7 +49,16 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ldmg.guidance import apply_rule, cosine, negative_flow, objective, rule_names
+from ldmg.guidance import (
+    GuidanceRule,
+    check_negatives,
+    check_rho,
+    cosine,
+    negative_flow,
+    objective,
+    rule_class,
+    rule_names,
+)
 from ldmg.schedule import NoiseScheduleConfig
 from ldmg.scorers import Scorer, Scores, score
 
@@ -102,10 +111,8 @@ class GuidanceConfig:
             raise ValueError(f"repeats must be in [1, 100], got {self.repeats}")
         if self.repeat_mode not in ("same_k", "renoise"):
             raise ValueError(f"repeat_mode must be 'same_k' or 'renoise', got {self.repeat_mode!r}")
-        if self.negatives not in ("logsumexp", "mean"):
-            raise ValueError(f"negatives must be 'logsumexp' or 'mean', got {self.negatives!r}")
-        if not (self.rho > 0 and self.rho < float("inf")):
-            raise ValueError(f"rho must be finite and > 0, got {self.rho}")
+        check_negatives(self.negatives)
+        check_rho(self.rho)
         if not 0.0 <= self.start < self.stop <= 1.0:
             raise ValueError(
                 f"start, stop must satisfy 0 <= start < stop <= 1, got {self.start}, {self.stop}"
@@ -120,6 +127,15 @@ class GuidanceConfig:
             raise ValueError(f"n_samples must be in [1, 100], got {self.n_samples}")
         if not 0 <= self.mcmc_steps <= 100:
             raise ValueError(f"mcmc_steps must be in [0, 100], got {self.mcmc_steps}")
+        self.rule_object()  # the rule takes the flat options it reads
+
+    def rule_object(self) -> GuidanceRule | None:
+        """``rule`` as a rule object with the flat options it takes (``negatives`` for
+        additive and perp_neg, ``rho`` for the LDMG rules; the others it does not read),
+        e.g. ``Additive(negatives="mean")``; None for "none"."""
+        if self.rule == "none":
+            return None
+        return rule_class(self.rule).from_flat(self.negatives, self.rho)
 
     @property
     def guided(self) -> bool:
@@ -139,9 +155,12 @@ def in_guidance_window(cfg: GuidanceConfig, step: int, n_steps: int) -> bool:
 
 
 def guidance_direction(cfg: GuidanceConfig, s: Scores) -> Tensor:
-    """``cfg.rule``'s g from a scorer's output, each row clipped to ``cfg.max_grad_norm``
-    when set, (B, D)."""
-    g = apply_rule(cfg.rule, s.f, s.dist, s.dist_grad, cfg.negatives, cfg.rho, s.posterior)
+    """``cfg.rule``'s g from a scorer's output (through :meth:`GuidanceConfig.rule_object`),
+    each row clipped to ``cfg.max_grad_norm`` when set, (B, D)."""
+    rule = cfg.rule_object()
+    if rule is None:
+        raise ValueError("rule 'none' gives no guidance direction")
+    g = rule(s.f, s.dist, s.dist_grad, s.posterior)
     if cfg.max_grad_norm is not None:
         norm = g.norm(dim=-1, keepdim=True)
         g = g * (cfg.max_grad_norm / norm.clamp_min(cfg.max_grad_norm))
