@@ -235,3 +235,51 @@ def test_end_k_returns_the_sample_entering_that_level():
 def test_new_config_fields_are_validated(kw, field):
     with pytest.raises(ValueError, match=field):
         GuidanceConfig(**kw)
+
+
+def test_strategies_are_objects_that_share_one_level_loop():
+    from ldmg.sampler import BestOfNStrategy, ITPSStrategy, RuleStrategy
+
+    kinds = {"rule": RuleStrategy, "itps": ITPSStrategy, "best_of_n": BestOfNStrategy}
+    for name, cls in kinds.items():
+        strategy = GuidanceConfig(strategy=name).strategy_object()
+        assert type(strategy) is cls and strategy.name == name
+
+
+def test_a_level_given_its_first_model_output_makes_one_call_less_and_the_same_steps():
+    # The hook LeRobot's steering uses: the caller has already made the level's first call.
+    from ldmg.sampler import DDIMProcess, LevelLoop
+
+    model, scorer = _model(), ClassifierScorer(_classifier(), 0, [1, 2, 3])
+    sampler = _guided(repeat_mode="renoise")
+    x = torch.randn(3, 16, 2, generator=torch.Generator().manual_seed(6))
+    outs = []
+    for given in (False, True):
+        loop = LevelLoop(
+            DDIMProcess(sampler), sampler.guidance, model, None, scorer, 10,
+            generator=torch.Generator().manual_seed(0),
+        )  # fmt: skip
+        k = torch.full((3,), 70, dtype=torch.long)
+        first = model(x, k, None).detach() if given else None
+        outs.append((loop.level(3, 70, x, guided=True, first_out=first), loop))
+    (a, la), (b, lb) = outs
+    assert torch.equal(a, b)
+    assert (la.denoiser_calls, lb.denoiser_calls) == (2, 1)
+    assert la.scorer_calls == lb.scorer_calls == 2
+
+
+@pytest.mark.parametrize("strategy", ["rule", "itps", "best_of_n"])
+def test_guided_sampling_works_under_inference_mode_and_gives_the_same_samples(strategy):
+    model, scorer = _model(), ClassifierScorer(_classifier(), 0, [1, 2, 3])
+    cfg = GuidanceConfig(rule="ldmg", scale=2.0, repeats=2, strategy=strategy, n_samples=2)
+    sampler = GuidedDDIMSampler(guidance=cfg)
+
+    def run():
+        gen = torch.Generator().manual_seed(3)
+        return sampler.sample(model, None, (3, 16, 2), scorer=scorer, generator=gen)
+
+    want = run()
+    with torch.inference_mode():
+        got = run()
+    assert got.actions.is_inference() and torch.equal(got.actions, want.actions)
+    assert got.scorer_calls == want.scorer_calls > 0

@@ -37,14 +37,23 @@ Guidance can be limited to a window of the denoising steps (``start``/``stop`` a
 fractions, as diffusers' guiders do) and its per-sample norm clipped (``max_grad_norm``).
 ``sample`` returns a :class:`SamplerOutput` and calls an optional ``callback`` after every
 denoiser call with a :class:`StepState` (diagnostics, figures, custom edits of x).
+
+The strategies are objects (:class:`RuleStrategy`, :class:`ITPSStrategy`,
+:class:`BestOfNStrategy`, built by :func:`make_strategy`) that parameterize one shared
+level loop, :class:`LevelLoop`. The loop knows the repeats, the window, the rule, the
+clipping, the callback, the diagnostics and the call counts; what is specific to a sampler
+(the model call, eq. 2's injection, the scheduler step, renoising, ITPS's resampling, the
+clean level best-of-N scores at) is a :class:`DenoisingProcess`: :class:`DDIMProcess` here,
+the flow sampler's in :mod:`ldmg.flow`, LeRobot's scheduler in :mod:`ldmg.lerobot.steer`.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import Tensor
@@ -137,6 +146,10 @@ class GuidanceConfig:
             return None
         return rule_class(self.rule).from_flat(self.negatives, self.rho)
 
+    def strategy_object(self) -> SamplingStrategy:
+        """``strategy`` as a :class:`SamplingStrategy` (:func:`make_strategy`)."""
+        return make_strategy(self)
+
     @property
     def guided(self) -> bool:
         """Whether sampling needs a scorer (best_of_n always: it scores its draws)."""
@@ -190,6 +203,7 @@ class StepDiagnostics:
     f_norm, fneg_norm, g_norm: (B,) norms of f, f- and the applied g.
     cos_f_fneg: (B,) cosine between f and f- (-1: exact cancellation geometry).
     dist: (B, J) the d_j; cos_f_n: (B, J) cosine between f and each normal n_j.
+    kind: "ddim", "mcmc" (an ITPS step) or "flow"; t: the flow time (None for DDIM).
     """
 
     k: int
@@ -202,6 +216,7 @@ class StepDiagnostics:
     cos_f_n: Tensor
     d_pos: Tensor = field(default_factory=lambda: torch.empty(0))
     kind: str = "ddim"
+    t: float | None = None
 
 
 @dataclass
@@ -216,6 +231,8 @@ class StepState:
     kind: "ddim" for the level's M steps, "mcmc" for an ITPS MCMC step (``repeat`` then
     counts the MCMC steps of the level and ``x_next`` is the resampled level-k sample).
     With "best_of_n" the callback sees every draw's calls, ``call`` counting per draw.
+    t: the flow time of :class:`ldmg.flow.GuidedFlowSampler`'s steps (None for DDIM), whose
+    eps and eps_hat are the velocity and the guided velocity.
     """
 
     call: int
@@ -229,6 +246,7 @@ class StepState:
     scores: Scores | None
     x_next: Tensor
     kind: str = "ddim"
+    t: float | None = None
 
 
 # Called after every denoiser call; a returned tensor replaces ``state.x_next``.
@@ -246,6 +264,442 @@ class SamplerOutput:
     diagnostics: list[StepDiagnostics] = field(default_factory=list)
     denoiser_calls: int = 0
     scorer_calls: int = 0
+
+
+# -- autograd under torch.inference_mode() ---------------------------------------------------
+
+
+def _has_inference(obj: Any) -> bool:
+    if isinstance(obj, Tensor):
+        return obj.is_inference()
+    if isinstance(obj, (list, tuple)):
+        return any(_has_inference(o) for o in obj)
+    if isinstance(obj, dict):
+        return any(_has_inference(o) for o in obj.values())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return any(_has_inference(getattr(obj, f.name)) for f in dataclasses.fields(obj))
+    return False
+
+
+def _normal(obj: Any) -> Any:
+    """``obj`` with every inference tensor cloned into a normal one (tensors in lists,
+    tuples, dicts and dataclasses too); call outside inference mode."""
+    if isinstance(obj, Tensor):
+        return obj.clone() if obj.is_inference() else obj
+    if isinstance(obj, list):
+        return [_normal(o) for o in obj]
+    if isinstance(obj, tuple):
+        items = [_normal(o) for o in obj]
+        return type(obj)(*items) if hasattr(obj, "_fields") else tuple(items)
+    if isinstance(obj, dict):
+        return {k: _normal(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type) and _has_inference(obj):
+        new = copy.copy(obj)
+        for f in dataclasses.fields(obj):
+            object.__setattr__(new, f.name, _normal(getattr(obj, f.name)))
+        return new
+    return obj
+
+
+def with_autograd(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` where autograd works: as is normally; under ``torch.inference_mode()``
+    or with inference tensors among ``args``, with inference mode off (grad enabled) and
+    every inference tensor of ``args`` cloned into a normal one, so that a scorer can
+    differentiate in x even when the caller samples under ``torch.inference_mode()``."""
+    if not torch.is_inference_mode_enabled() and not _has_inference(args):
+        return fn(*args)
+    with torch.inference_mode(False):
+        return fn(*_normal(args))
+
+
+# -- the shared level loop -------------------------------------------------------------------
+
+
+class DenoisingProcess(Protocol):
+    """What the shared :class:`LevelLoop` needs from one sampler; ``level`` is whatever
+    the process indexes its steps by (a DDIM timestep k, a flow step index). Shapes:
+    x (B, ...), the model output ``out`` of x's shape, g (B, D)."""
+
+    kind: str  # StepState.kind of the ordinary steps
+
+    def evaluate(
+        self,
+        model: Denoiser,
+        scorer: Scorer | None,
+        x: Tensor,
+        level: Any,
+        cond: Any,
+        out: Tensor | None = None,
+    ) -> tuple[Tensor, Scores | None]:
+        """The model's output at (x, level) (``out`` when the caller already has it) and,
+        when ``scorer`` is given, its scores at x."""
+        ...
+
+    def guidable(self, level: Any) -> bool:
+        """Whether guidance can act at this level at all."""
+        ...
+
+    def guide(self, out: Tensor, g: Tensor, scale: float, level: Any) -> Tensor:
+        """The guided model output (eq. 2 for DDIM)."""
+        ...
+
+    def step(
+        self, out_hat: Tensor, level: Any, x: Tensor, evaluate: Callable[[Tensor, Any], Tensor]
+    ) -> Tensor:
+        """The sample after one step from x at ``level``; ``evaluate(x', level')`` gives the
+        (guided) output of a further model call, for multi-stage solvers."""
+        ...
+
+    def renoise(self, x_next: Tensor, level: Any, generator: torch.Generator | None) -> Tensor:
+        """Noise a stepped sample back to ``level`` (the "renoise" repeats)."""
+        ...
+
+    def resample(
+        self, out_hat: Tensor, level: Any, x: Tensor, generator: torch.Generator | None
+    ) -> Tensor:
+        """ITPS's MCMC step: the clean prediction from ``out_hat``, noised back to ``level``."""
+        ...
+
+    def clean_scores(self, scorer: Scorer, x: Tensor, cond: Any) -> Scores:
+        """The scorer on a finished (clean) sample, for best-of-N."""
+        ...
+
+    def k(self, level: Any) -> int:
+        """StepState.k / StepDiagnostics.k of a level."""
+        ...
+
+    def t(self, level: Any) -> float | None:
+        """StepState.t / StepDiagnostics.t of a level (None for DDIM)."""
+        ...
+
+
+@dataclass
+class _Eval:
+    out: Tensor
+    out_hat: Tensor
+    g: Tensor | None
+    scores: Scores | None
+
+
+class LevelLoop:
+    """One plan's level loop, shared by the samplers and their strategies.
+
+    For each (step, level) of a pass the strategy decides what runs (:meth:`level`: the
+    M repeats; :meth:`mcmc`: ITPS's MCMC steps). Every model call goes through
+    :meth:`evaluate` (scorer, rule, clipping, injection, diagnostics, counts) and every
+    step ends with the callback. ``call`` counts the denoiser calls of the current pass
+    (:attr:`StepState.call`), ``denoiser_calls`` and ``scorer_calls`` those of the plan.
+    """
+
+    def __init__(
+        self,
+        process: DenoisingProcess,
+        guidance: GuidanceConfig,
+        model: Denoiser,
+        cond: Any,
+        scorer: Scorer | None,
+        n_levels: int,
+        generator: torch.Generator | None = None,
+        callback: StepCallback | None = None,
+        return_diagnostics: bool = False,
+    ) -> None:
+        self.process = process
+        self.guidance = guidance
+        self.model = model
+        self.cond = cond
+        self.scorer = scorer
+        self.n_levels = n_levels
+        self.generator = generator
+        self.callback = callback
+        self.return_diagnostics = return_diagnostics
+        self.call = 0
+        self.denoiser_calls = 0
+        self.scorer_calls = 0
+        self.diagnostics: list[StepDiagnostics] = []
+
+    def guided_at(self, step: int, level: Any) -> bool:
+        """Whether the rule may guide step ``step`` (the window, and the process allows it)."""
+        return in_guidance_window(self.guidance, step, self.n_levels) and self.process.guidable(
+            level
+        )
+
+    def evaluate(
+        self,
+        x: Tensor,
+        level: Any,
+        guided: bool,
+        repeat: int,
+        kind: str,
+        out: Tensor | None = None,
+    ) -> _Eval:
+        """One model call at (x, level) (none when ``out`` is given), guided if asked."""
+        cfg = self.guidance
+        guided = guided and self.process.guidable(level)
+        out, s = self.process.evaluate(
+            self.model, self.scorer if guided else None, x, level, self.cond, out
+        )
+        if guided:
+            assert s is not None
+            self.scorer_calls += 1
+            g = guidance_direction(cfg, s)
+            out_hat = self.process.guide(out, g, cfg.scale, level)
+            if self.return_diagnostics:
+                self.diagnostics.append(self._diagnose(level, repeat, s, g, kind))
+            return _Eval(out, out_hat, g, s)
+        return _Eval(out, out, None, None)
+
+    def _counted(self, x: Tensor, level: Any, guided: bool, repeat: int, kind: str) -> _Eval:
+        ev = self.evaluate(x, level, guided, repeat, kind)
+        self.call += 1
+        self.denoiser_calls += 1
+        return ev
+
+    def _state(
+        self,
+        call: int,
+        step: int,
+        level: Any,
+        r: int,
+        x: Tensor,
+        ev: _Eval,
+        x_next: Tensor,
+        kind: str,
+    ) -> StepState:
+        p = self.process
+        return StepState(
+            call=call,
+            step=step,
+            k=p.k(level),
+            repeat=r,
+            x=x,
+            eps=ev.out,
+            eps_hat=ev.out_hat,
+            g=ev.g,
+            scores=ev.scores,
+            x_next=x_next,
+            kind=kind,
+            t=p.t(level),
+        )
+
+    def _finish(self, state: StepState) -> Tensor:
+        if self.callback is not None:
+            replaced = self.callback(state)
+            if replaced is not None:
+                return replaced
+        return state.x_next
+
+    def level(
+        self, step: int, level: Any, x: Tensor, guided: bool, first_out: Tensor | None = None
+    ) -> Tensor:
+        """The level's M repeats (``repeat_mode``): each one model call (the first one is
+        ``first_out`` when the caller has made it), guided when ``guided``, one step, and in
+        "renoise" mode the noise back to the level after all but the last."""
+        cfg, proc = self.guidance, self.process
+        for r in range(cfg.repeats):
+            call = self.call
+            if r == 0 and first_out is not None:
+                ev = self.evaluate(x, level, guided, r, proc.kind, out=first_out)
+            else:
+                ev = self._counted(x, level, guided, r, proc.kind)
+
+            def more(x2: Tensor, level2: Any, r: int = r) -> Tensor:
+                return self._counted(x2, level2, guided, r, proc.kind).out_hat
+
+            x_next = proc.step(ev.out_hat, level, x, more)
+            if cfg.repeat_mode == "renoise" and r < cfg.repeats - 1:
+                x_next = proc.renoise(x_next, level, self.generator)
+            x = self._finish(self._state(call, step, level, r, x, ev, x_next, proc.kind))
+        return x
+
+    def mcmc(self, step: int, level: Any, x: Tensor) -> Tensor:
+        """ITPS: ``mcmc_steps`` guided MCMC steps at the level (kind "mcmc")."""
+        proc = self.process
+        for i in range(self.guidance.mcmc_steps):
+            call = self.call
+            ev = self._counted(x, level, True, i, "mcmc")
+            x_next = proc.resample(ev.out_hat, level, x, self.generator)
+            x = self._finish(self._state(call, step, level, i, x, ev, x_next, "mcmc"))
+        return x
+
+    def run(
+        self, x: Tensor, levels: Sequence[tuple[int, Any]], strategy: SamplingStrategy
+    ) -> Tensor:
+        """One pass over ``levels`` ((step index, level) pairs) from x."""
+        self.call = 0
+        for step, level in levels:
+            x = strategy.level(self, step, level, x)
+        return x
+
+    def _diagnose(self, level: Any, r: int, s: Scores, g: Tensor, kind: str) -> StepDiagnostics:
+        fneg = negative_flow(s.dist, s.dist_grad, self.guidance.negatives)
+        return StepDiagnostics(
+            k=self.process.k(level),
+            repeat=r,
+            f_norm=s.f.norm(dim=-1),
+            fneg_norm=fneg.norm(dim=-1),
+            g_norm=g.norm(dim=-1),
+            cos_f_fneg=cosine(s.f, fneg),
+            dist=s.dist,
+            cos_f_n=cosine(s.f[:, None, :], s.dist_grad),
+            d_pos=s.d_pos,
+            kind=kind,
+            t=self.process.t(level),
+        )
+
+
+# -- the strategies --------------------------------------------------------------------------
+
+
+class SamplingStrategy:
+    """How a plan spends its calls; parameterizes the shared :class:`LevelLoop`.
+
+    ``level(loop, step, level, x)`` runs one level of a pass; ``sample(loop, init,
+    levels)`` runs the plan (one pass from ``init()`` by default) and returns the actions.
+    """
+
+    name: ClassVar[str] = ""
+
+    def level(self, loop: LevelLoop, step: int, level: Any, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def sample(
+        self, loop: LevelLoop, init: Callable[[], Tensor], levels: Sequence[tuple[int, Any]]
+    ) -> Tensor:
+        return loop.run(init(), levels, self)
+
+
+class RuleStrategy(SamplingStrategy):
+    """ "rule": the rule guides the M steps of every level inside the window."""
+
+    name: ClassVar[str] = "rule"
+
+    def level(self, loop: LevelLoop, step: int, level: Any, x: Tensor) -> Tensor:
+        return loop.level(step, level, x, guided=loop.guided_at(step, level))
+
+
+class ITPSStrategy(SamplingStrategy):
+    """ "itps": ``mcmc_steps`` guided MCMC steps before each guided level's M unguided steps."""
+
+    name: ClassVar[str] = "itps"
+
+    def level(self, loop: LevelLoop, step: int, level: Any, x: Tensor) -> Tensor:
+        if loop.guided_at(step, level):
+            x = loop.mcmc(step, level, x)
+        return loop.level(step, level, x, guided=False)
+
+
+class BestOfNStrategy(SamplingStrategy):
+    """ "best_of_n": ``n_samples`` unguided passes, each from ``init()``; per row the draw
+    with the highest eq. 1 objective d at the clean level is kept (the first on ties)."""
+
+    name: ClassVar[str] = "best_of_n"
+
+    def level(self, loop: LevelLoop, step: int, level: Any, x: Tensor) -> Tensor:
+        return loop.level(step, level, x, guided=False)
+
+    def sample(
+        self, loop: LevelLoop, init: Callable[[], Tensor], levels: Sequence[tuple[int, Any]]
+    ) -> Tensor:
+        assert loop.scorer is not None
+        best: Tensor | None = None
+        best_score: Tensor | None = None
+        for _ in range(loop.guidance.n_samples):
+            x = loop.run(init(), levels, self)
+            s = loop.process.clean_scores(loop.scorer, x, loop.cond)
+            loop.scorer_calls += 1
+            d = objective(s.d_pos, s.dist, loop.guidance.negatives)  # (B,)
+            if best is None or best_score is None:
+                best, best_score = x, d
+            else:
+                better = d > best_score
+                best = torch.where(better.reshape(-1, *([1] * (x.ndim - 1))), x, best)
+                best_score = torch.where(better, d, best_score)
+        assert best is not None
+        return best
+
+
+_STRATEGIES: dict[str, type[SamplingStrategy]] = {
+    c.name: c for c in (RuleStrategy, BestOfNStrategy, ITPSStrategy)
+}
+
+
+def make_strategy(cfg: GuidanceConfig) -> SamplingStrategy:
+    """The strategy object of ``cfg.strategy`` (one of :data:`STRATEGIES`)."""
+    return _STRATEGIES[cfg.strategy]()
+
+
+def check_scorer(cfg: GuidanceConfig, scorer: Scorer | None) -> None:
+    """ValueError when ``cfg`` needs a scorer and none is given."""
+    if cfg.guided and scorer is None:
+        if cfg.strategy == "best_of_n":
+            raise ValueError("strategy best_of_n ranks its draws: it needs a scorer")
+        raise ValueError(f"rule {cfg.rule!r} with scale {cfg.scale} needs a scorer")
+
+
+# -- DDIM ------------------------------------------------------------------------------------
+
+
+class DDIMProcess:
+    """The DDIM sampler's :class:`DenoisingProcess`: levels are DDIM timesteps k, the model
+    predicts eps, eq. 2 injects g, diffusers' ``DDIMScheduler.step`` (eta = 0) steps."""
+
+    kind = "ddim"
+
+    def __init__(self, sampler: GuidedDDIMSampler) -> None:
+        self.sampler = sampler
+        self.scheduler = sampler.scheduler
+
+    def evaluate(
+        self,
+        model: Denoiser,
+        scorer: Scorer | None,
+        x: Tensor,
+        level: int,
+        cond: Any,
+        out: Tensor | None = None,
+    ) -> tuple[Tensor, Scores | None]:
+        k_batch = torch.full((x.shape[0],), level, dtype=torch.long, device=x.device)
+        if out is None:
+            with torch.no_grad():
+                out = model(x, k_batch, cond)
+        if scorer is None:
+            return out, None
+        return out, with_autograd(score, scorer, x, k_batch, cond, out)
+
+    def guidable(self, level: int) -> bool:
+        return True
+
+    def guide(self, out: Tensor, g: Tensor, scale: float, level: int) -> Tensor:
+        return guided_eps(out, g, scale, self.sampler.alpha_bar(level))
+
+    def step(
+        self, out_hat: Tensor, level: int, x: Tensor, evaluate: Callable[[Tensor, Any], Tensor]
+    ) -> Tensor:
+        with torch.no_grad():
+            return self.scheduler.step(out_hat, level, x, eta=0.0).prev_sample
+
+    def renoise(self, x_next: Tensor, level: int, generator: torch.Generator | None) -> Tensor:
+        with torch.no_grad():
+            return self.sampler.renoise(x_next, level, generator)
+
+    def resample(
+        self, out_hat: Tensor, level: int, x: Tensor, generator: torch.Generator | None
+    ) -> Tensor:
+        ab = self.sampler.alpha_bar(level)
+        with torch.no_grad():
+            x0 = self.scheduler.step(out_hat, level, x, eta=0.0).pred_original_sample
+            z = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            return ab**0.5 * x0 + (1.0 - ab) ** 0.5 * z
+
+    def clean_scores(self, scorer: Scorer, x: Tensor, cond: Any) -> Scores:
+        k0 = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+        return with_autograd(scorer, x, k0, cond)
+
+    def k(self, level: int) -> int:
+        return level
+
+    def t(self, level: int) -> float | None:
+        return None
 
 
 class GuidedDDIMSampler:
@@ -303,146 +757,40 @@ class GuidedDDIMSampler:
         ``end_k`` (one of ``self.timesteps``) stops before the first call at that level
         and returns the sample that would enter it. Diagnostics are collected for the
         guided calls when ``return_diagnostics``. With strategy "best_of_n", ``x_init`` and
-        ``end_k`` are refused (N draws of one start, a noisy sample to score).
+        ``end_k`` are refused (N draws of one start, a noisy sample to score). Scorer calls
+        work under ``torch.inference_mode()`` too (:func:`with_autograd`).
         """
         cfg = self.guidance
-        if cfg.guided and scorer is None:
-            if cfg.strategy == "best_of_n":
-                raise ValueError("strategy best_of_n ranks its draws: it needs a scorer")
-            raise ValueError(f"rule {cfg.rule!r} with scale {cfg.scale} needs a scorer")
+        check_scorer(cfg, scorer)
         if end_k is not None and int(end_k) not in self.timesteps:
             raise ValueError(f"end_k must be one of the DDIM timesteps {self.timesteps}")
-        if cfg.strategy == "best_of_n":
-            if x_init is not None or end_k is not None:
-                raise ValueError("strategy 'best_of_n' takes neither x_init nor end_k")
-            assert scorer is not None
-            return self._best_of_n(model, cond, shape, scorer, generator, device, dtype, callback)
-        if x_init is not None:
-            x = x_init.clone()
-        else:
-            x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
-        batch = x.shape[0]
-        diags: list[StepDiagnostics] = []
-        call = scored = 0
-        for step, k in enumerate(self.timesteps):
-            if end_k is not None and k == int(end_k):
-                break
-            guided = self.guided_at(step)
-            k_batch = torch.full((batch,), k, dtype=torch.long, device=x.device)
-            ab = self.alpha_bar(k)
-            if guided and cfg.strategy == "itps":
-                assert scorer is not None
-                for i in range(cfg.mcmc_steps):
-                    with torch.no_grad():
-                        eps = model(x, k_batch, cond)
-                    s = score(scorer, x, k_batch, cond, eps)
-                    g = self.guidance_direction(s)
-                    eps_hat = guided_eps(eps, g, cfg.scale, ab)
-                    if return_diagnostics:
-                        diags.append(self._diagnose(k, i, s, g, kind="mcmc"))
-                    with torch.no_grad():
-                        x0 = self.scheduler.step(eps_hat, k, x, eta=0.0).pred_original_sample
-                        z = torch.randn(
-                            x.shape, generator=generator, device=x.device, dtype=x.dtype
-                        )
-                        x_next = ab**0.5 * x0 + (1.0 - ab) ** 0.5 * z
-                    if callback is not None:
-                        state = StepState(call, step, k, i, x, eps, eps_hat, g, s, x_next, "mcmc")
-                        replaced = callback(state)
-                        if replaced is not None:
-                            x_next = replaced
-                    x = x_next
-                    call += 1
-                    scored += 1
-            rule_guided = guided and cfg.strategy == "rule"
-            for r in range(cfg.repeats):
-                with torch.no_grad():
-                    eps = model(x, k_batch, cond)
-                eps_hat, g, s = eps, None, None
-                if rule_guided:
-                    assert scorer is not None
-                    s = score(scorer, x, k_batch, cond, eps)
-                    scored += 1
-                    g = self.guidance_direction(s)
-                    eps_hat = guided_eps(eps, g, cfg.scale, ab)
-                    if return_diagnostics:
-                        diags.append(self._diagnose(k, r, s, g))
-                with torch.no_grad():
-                    x_prev = self.scheduler.step(eps_hat, k, x, eta=0.0).prev_sample
-                    if cfg.repeat_mode == "renoise" and r < cfg.repeats - 1:
-                        x_next = self.renoise(x_prev, k, generator)
-                    else:
-                        x_next = x_prev
-                if callback is not None:
-                    state = StepState(call, step, k, r, x, eps, eps_hat, g, s, x_next)
-                    replaced = callback(state)
-                    if replaced is not None:
-                        x_next = replaced
-                x = x_next
-                call += 1
-        return SamplerOutput(x, diags, denoiser_calls=call, scorer_calls=scored)
+        if cfg.strategy == "best_of_n" and (x_init is not None or end_k is not None):
+            raise ValueError("strategy 'best_of_n' takes neither x_init nor end_k")
+        steps = list(enumerate(self.timesteps))
+        if end_k is not None:
+            steps = steps[: self.timesteps.index(int(end_k))]
 
-    def _best_of_n(
-        self,
-        model: Denoiser,
-        cond: Any,
-        shape: tuple[int, ...],
-        scorer: Scorer,
-        generator: torch.Generator | None,
-        device: torch.device | str | None,
-        dtype: torch.dtype,
-        callback: StepCallback | None,
-    ) -> SamplerOutput:
-        """N unguided draws (same schedule and repeats), each clean chunk scored at k = 0
-        with eq. 1's d; per row the highest-scoring draw is kept (the first on ties)."""
-        cfg = self.guidance
-        inner = GuidedDDIMSampler(
-            self.schedule, dataclasses.replace(cfg, rule="none", strategy="rule")
+        def init() -> Tensor:
+            if x_init is not None:
+                return x_init.clone()
+            return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+
+        loop = LevelLoop(
+            DDIMProcess(self),
+            cfg,
+            model,
+            cond,
+            scorer,
+            len(self.timesteps),
+            generator=generator,
+            callback=callback,
+            return_diagnostics=return_diagnostics,
         )
-        best: Tensor | None = None
-        best_score: Tensor | None = None
-        calls = 0
-        for _ in range(cfg.n_samples):
-            out = inner.sample(
-                model,
-                cond,
-                shape,
-                generator=generator,
-                device=device,
-                dtype=dtype,
-                callback=callback,
-            )
-            calls += out.denoiser_calls
-            x = out.actions
-            k0 = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
-            s = scorer(x, k0, cond)
-            score = objective(s.d_pos, s.dist, cfg.negatives)  # (B,)
-            if best is None or best_score is None:
-                best, best_score = x, score
-            else:
-                better = score > best_score
-                best = torch.where(better.reshape(-1, *([1] * (x.ndim - 1))), x, best)
-                best_score = torch.where(better, score, best_score)
-        assert best is not None
-        return SamplerOutput(best, [], denoiser_calls=calls, scorer_calls=cfg.n_samples)
+        x = cfg.strategy_object().sample(loop, init, steps)
+        return SamplerOutput(
+            x, loop.diagnostics, denoiser_calls=loop.denoiser_calls, scorer_calls=loop.scorer_calls
+        )
 
     def renoise(self, x_prev: Tensor, k: int, generator: torch.Generator | None) -> Tensor:
         """Noise a sample at level prev(k) back to level k (forward q(x_k | x_prev))."""
         return renoise(x_prev, self.alpha_bar(k), self.alpha_bar(self._prev(k)), generator)
-
-    def _diagnose(
-        self, k: int, r: int, s: Scores, g: Tensor, kind: str = "ddim"
-    ) -> StepDiagnostics:
-        fneg = negative_flow(s.dist, s.dist_grad, self.guidance.negatives)
-        return StepDiagnostics(
-            k=k,
-            repeat=r,
-            f_norm=s.f.norm(dim=-1),
-            fneg_norm=fneg.norm(dim=-1),
-            g_norm=g.norm(dim=-1),
-            cos_f_fneg=cosine(s.f, fneg),
-            dist=s.dist,
-            cos_f_n=cosine(s.f[:, None, :], s.dist_grad),
-            d_pos=s.d_pos,
-            kind=kind,
-        )
