@@ -5,12 +5,16 @@ LeRobot's ``DiffusionModel.conditional_sample`` draws the prior, calls
 global_cond=...)`` and ``x = noise_scheduler.step(eps, t, x, generator=...).prev_sample``.
 While a :class:`Steering` is active, that loop runs unchanged with two additions:
 
-- a forward hook on ``policy.diffusion.unet`` replaces eps by eq. 2's
-  ``eps - s sqrt(1 - alpha_bar_t) g``, with g the configured rule's direction from the
-  scorer's output on the current chunk (only for the steps inside the guidance window);
-- ``policy.diffusion.noise_scheduler`` is wrapped so that each ``step`` runs the M repeats
-  of ``GuidanceConfig`` (``same_k``: M scheduler steps at the same t; ``renoise``: after each
-  of the first M - 1 steps the sample is noised back to level t).
+- a forward hook on ``policy.diffusion.unet`` records the call's ``global_cond`` and counts
+  the calls (it leaves eps as it is);
+- ``policy.diffusion.noise_scheduler`` is wrapped so that each ``step(eps, t, x)`` runs the
+  level through ldmg's shared level loop (:class:`ldmg.sampler.LevelLoop`, strategy "rule"),
+  with LeRobot's eps as the level's first model output: the M repeats of
+  ``GuidanceConfig`` (``same_k``: M scheduler steps at the same t; ``renoise``: after each
+  of the first M - 1 steps the sample is noised back to level t), each guided by eq. 2's
+  ``eps - s sqrt(1 - alpha_bar_t) g`` with g the configured rule's direction from the
+  scorer's output on the current chunk (only for the steps inside the guidance window),
+  each stepped by LeRobot's own scheduler.
 
 So ``select_action``, ``predict_action_chunk``, the observation queues, the prior noise and
 LeRobot's DDPM or DDIM scheduler are LeRobot's own. Guidance acts on the chunk the UNet
@@ -34,7 +38,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ldmg.sampler import GuidanceConfig, guidance_direction, guided_eps, in_guidance_window, renoise
+from ldmg.sampler import (
+    GuidanceConfig,
+    LevelLoop,
+    guided_eps,
+    in_guidance_window,
+    renoise,
+    with_autograd,
+)
 from ldmg.scorers import Scorer, Scores
 
 Unnormalize = Callable[[Tensor], Tensor]
@@ -67,9 +78,70 @@ class LeRobotCond:
         return x if self.unnormalize is None else self.unnormalize(x)
 
 
+class _LeRobotProcess:
+    """LeRobot's scheduler as the shared loop's :class:`ldmg.sampler.DenoisingProcess`, for
+    one ``step(eps, timestep, x, *args, **kwargs)`` call: levels are LeRobot's timesteps,
+    the model is its UNet on the recorded ``global_cond``, steps are its scheduler's."""
+
+    kind = "ddim"
+
+    def __init__(self, steering: Steering, timestep: Any, args: tuple, kwargs: dict) -> None:
+        self.steering = steering
+        self.timestep = timestep
+        self.args = args
+        self.kwargs = kwargs
+        self.last: Any = None  # the scheduler's output of the last step
+
+    def evaluate(
+        self,
+        model: Any,
+        scorer: Scorer | None,
+        x: Tensor,
+        level: int,
+        cond: Any,
+        out: Tensor | None = None,
+    ) -> tuple[Tensor, Scores | None]:
+        k_batch = torch.full(x.shape[:1], level, dtype=torch.long, device=x.device)
+        if out is None:
+            out = model(x, k_batch, cond)
+        if scorer is None:
+            return out, None
+        return out, with_autograd(scorer, x, k_batch, cond)
+
+    def guidable(self, level: int) -> bool:
+        return True
+
+    def guide(self, out: Tensor, g: Tensor, scale: float, level: int) -> Tensor:
+        return guided_eps(out, g, scale, self.steering.alpha_bar(level))
+
+    def step(self, out_hat: Tensor, level: int, x: Tensor, evaluate: Any) -> Tensor:
+        sched = self.steering._scheduler
+        self.last = sched.step(
+            out_hat, self.timestep, x, *self.args, return_dict=True, **self.kwargs
+        )
+        return self.last.prev_sample
+
+    def renoise(self, x_next: Tensor, level: int, generator: torch.Generator | None) -> Tensor:
+        st = self.steering
+        return renoise(x_next, st.alpha_bar(level), st.alpha_bar(st.previous(level)), generator)
+
+    def resample(self, out_hat: Tensor, level: int, x: Tensor, generator: Any) -> Tensor:
+        raise NotImplementedError("a LeRobot policy is steered with strategy 'rule' only")
+
+    def clean_scores(self, scorer: Scorer, x: Tensor, cond: Any) -> Scores:
+        raise NotImplementedError("a LeRobot policy is steered with strategy 'rule' only")
+
+    def k(self, level: int) -> int:
+        return level
+
+    def t(self, level: int) -> float | None:
+        return None
+
+
 class _SteeredScheduler:
-    """LeRobot's scheduler with ``step`` running the configured M repeats; everything else
-    (``set_timesteps``, ``timesteps``, ``config``, ``add_noise``...) is the scheduler's own."""
+    """LeRobot's scheduler with ``step`` running the level through the shared loop (the
+    configured M repeats, guided inside the window); everything else (``set_timesteps``,
+    ``timesteps``, ``config``, ``add_noise``...) is the scheduler's own."""
 
     def __init__(self, inner: Any, steering: Steering) -> None:
         object.__setattr__(self, "_inner", inner)
@@ -82,20 +154,25 @@ class _SteeredScheduler:
         setattr(self._inner, name, value)
 
     def step(self, model_output: Tensor, timestep: Any, sample: Tensor, *args: Any, **kwargs: Any):
-        st, cfg = self._steering, self._steering.guidance
+        st = self._steering
         return_dict = kwargs.pop("return_dict", True)
-        out = self._inner.step(model_output, timestep, sample, *args, return_dict=True, **kwargs)
-        x = out.prev_sample
+        process = _LeRobotProcess(st, timestep, args, kwargs)
+        steps = [int(v) for v in self._inner.timesteps]
         t = int(timestep)
-        for _ in range(1, cfg.repeats):
-            if cfg.repeat_mode == "renoise":
-                x = renoise(
-                    x, st.alpha_bar(t), st.alpha_bar(st.previous(t)), kwargs.get("generator")
-                )
-            t_batch = torch.full(x.shape[:1], t, dtype=torch.long, device=x.device)
-            eps = st.unet(x, t_batch, global_cond=st.last_global_cond)
-            out = self._inner.step(eps, timestep, x, *args, return_dict=True, **kwargs)
-            x = out.prev_sample
+        index = steps.index(t) if t in steps else -1
+        guided = index >= 0 and in_guidance_window(st.guidance, index, len(steps))
+        loop = LevelLoop(
+            process,
+            st.guidance,
+            st.denoise,
+            st.cond() if guided else None,
+            st.scorer,
+            len(steps),
+            generator=kwargs.get("generator"),
+        )
+        loop.level(index, t, sample, guided, first_out=model_output)
+        st.scorer_calls += loop.scorer_calls
+        out = process.last
         return out if return_dict else out.to_tuple()
 
 
@@ -160,27 +237,25 @@ class Steering:
         i = steps.index(t)
         return steps[i + 1] if i + 1 < len(steps) else -1
 
-    def _hook(self, module: Any, args: tuple, kwargs: dict, output: Tensor) -> Tensor | None:
-        x = args[0]
-        t = args[1] if len(args) > 1 else kwargs["timestep"]
-        gc = args[2] if len(args) > 2 else kwargs.get("global_cond")
-        self.last_global_cond = gc
+    def _hook(self, module: Any, args: tuple, kwargs: dict, output: Tensor) -> None:
+        """Record the UNet call's ``global_cond`` and count it; eps is left as it is (the
+        guidance is injected by the scheduler wrapper's level loop)."""
+        self.last_global_cond = args[2] if len(args) > 2 else kwargs.get("global_cond")
         self.denoiser_calls += 1
-        steps = [int(v) for v in self._scheduler.timesteps]
-        t_all = torch.as_tensor(t).reshape(-1)
-        k = int(t_all[0])
-        if k not in steps or not bool((t_all == k).all()):
-            return None  # not a sampling-loop call (e.g. a training loss): LeRobot's eps
-        if not in_guidance_window(self.guidance, steps.index(k), len(steps)):
-            return None
-        assert self.scorer is not None
+
+    def denoise(self, x: Tensor, k: Tensor, cond: Any) -> Tensor:
+        """The policy's UNet as the level loop's model, on the recorded ``global_cond``."""
+        return self.unet(x, k, global_cond=self.last_global_cond)
+
+    def cond(self) -> LeRobotCond:
+        """The scorer's cond for the current sampling call (the recorded ``global_cond``)."""
         cfg = self.policy.config
-        cond = LeRobotCond(gc, cfg.n_obs_steps, cfg.robot_state_feature.shape[0], self.unnormalize)
-        k_batch = torch.full(x.shape[:1], k, dtype=torch.long, device=x.device)
-        scores = self.scorer(x, k_batch, cond)
-        self.scorer_calls += 1
-        g = guidance_direction(self.guidance, scores)
-        return guided_eps(output, g, self.guidance.scale, self.alpha_bar(k))
+        return LeRobotCond(
+            self.last_global_cond,  # type: ignore[arg-type]
+            cfg.n_obs_steps,
+            cfg.robot_state_feature.shape[0],
+            self.unnormalize,
+        )
 
     def attach(self) -> Steering:
         """Install the hook and the scheduler wrapper (and clear the policy's queues)."""
