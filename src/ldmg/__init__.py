@@ -6,7 +6,22 @@ needs the ``bench`` extra; its gymnasium id ``ldmg/CubeTouch-v0`` is registered 
 when gymnasium is installed (registration does not import pymunk).
 """
 
-from ldmg.guidance import RULES, additive, ldmg, perp_neg, positive
+from ldmg.flow import FlowConfig, GuidedFlowSampler
+from ldmg.guidance import (
+    DNG,
+    LDMG,
+    RULES,
+    Additive,
+    GuidanceRule,
+    LDMGInflow,
+    PerpNeg,
+    Positive,
+    additive,
+    ldmg,
+    make_rule,
+    perp_neg,
+    positive,
+)
 from ldmg.sampler import GuidanceConfig, GuidedDDIMSampler
 from ldmg.schedule import NoiseScheduleConfig
 from ldmg.scorers import ClassifierScorer, LatentDynamicsScorer, Scores
@@ -14,16 +29,26 @@ from ldmg.scorers import ClassifierScorer, LatentDynamicsScorer, Scores
 __version__ = "0.1.0"
 
 __all__ = [
+    "DNG",
+    "LDMG",
     "RULES",
+    "Additive",
     "ClassifierScorer",
+    "FlowConfig",
     "GuidanceConfig",
+    "GuidanceRule",
     "GuidedDDIMSampler",
+    "GuidedFlowSampler",
+    "LDMGInflow",
     "LatentDynamicsScorer",
     "NoiseScheduleConfig",
+    "PerpNeg",
+    "Positive",
     "Scores",
     "__version__",
     "additive",
     "ldmg",
+    "make_rule",
     "perp_neg",
     "positive",
 ]

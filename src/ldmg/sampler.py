@@ -417,11 +417,13 @@ class LevelLoop:
         self.scorer_calls = 0
         self.diagnostics: list[StepDiagnostics] = []
 
+    def in_window(self, step: int) -> bool:
+        """Whether step ``step`` lies in the guidance window (and the config guides)."""
+        return in_guidance_window(self.guidance, step, self.n_levels)
+
     def guided_at(self, step: int, level: Any) -> bool:
-        """Whether the rule may guide step ``step`` (the window, and the process allows it)."""
-        return in_guidance_window(self.guidance, step, self.n_levels) and self.process.guidable(
-            level
-        )
+        """Whether step ``step`` is in the window and the process can guide at ``level``."""
+        return self.in_window(step) and self.process.guidable(level)
 
     def evaluate(
         self,
@@ -569,16 +571,18 @@ class SamplingStrategy:
 
 
 class RuleStrategy(SamplingStrategy):
-    """ "rule": the rule guides the M steps of every level inside the window."""
+    """Strategy "rule": the rule guides the M steps of every level inside the window (each
+    model call where the process can guide)."""
 
     name: ClassVar[str] = "rule"
 
     def level(self, loop: LevelLoop, step: int, level: Any, x: Tensor) -> Tensor:
-        return loop.level(step, level, x, guided=loop.guided_at(step, level))
+        return loop.level(step, level, x, guided=loop.in_window(step))
 
 
 class ITPSStrategy(SamplingStrategy):
-    """ "itps": ``mcmc_steps`` guided MCMC steps before each guided level's M unguided steps."""
+    """Strategy "itps": ``mcmc_steps`` guided MCMC steps before each guided level's M
+    unguided steps."""
 
     name: ClassVar[str] = "itps"
 
@@ -589,8 +593,8 @@ class ITPSStrategy(SamplingStrategy):
 
 
 class BestOfNStrategy(SamplingStrategy):
-    """ "best_of_n": ``n_samples`` unguided passes, each from ``init()``; per row the draw
-    with the highest eq. 1 objective d at the clean level is kept (the first on ties)."""
+    """Strategy "best_of_n": ``n_samples`` unguided passes, each from ``init()``; per row
+    the draw with the highest eq. 1 objective d at the clean level is kept (the first on ties)."""
 
     name: ClassVar[str] = "best_of_n"
 
