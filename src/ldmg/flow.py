@@ -41,8 +41,9 @@ What the scorer sees (``FlowConfig.score_on``), and the level k (B,) long it get
   velocity model (its forward runs with grad; one batched backward for the 1 + J
   gradients), i.e. g is the rule on grad_x d(x1_hat(x)).
 
-Default ``"x1_hat"``, chosen by measurement (``python tests/test_flow.py`` prints it; test 2 of
-tests/test_flow.py re-checks one row): a 2D mixture of two Gaussians (means (-1.5, 0) and
+Default ``"x1_hat"``, chosen by measurement (``python tests/library/test_flow.py`` prints it; test 2
+of
+tests/library/test_flow.py re-checks one row): a 2D mixture of two Gaussians (means (-1.5, 0) and
 (1.5, 0), sigma 0.25, weights 1/2) with its exact velocity field, the scorer d+ = a . x,
 a = (alpha, 0), rule "positive", s = 1. The closed form is exponential tilting, p(x1)
 exp(s a . x1): the weights become w_i exp(s a . mu_i), so the right mode's share goes from

@@ -26,6 +26,7 @@ from ldmg.models.unet import ConditionalUnet1D, ImageEncoder
 from ldmg.schedule import NoiseScheduleConfig
 
 Obs = Tensor | dict[str, Tensor]
+OBJECTIVES = ("ddpm", "flow")
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,11 @@ class PolicyConfig:
     action_start: the first executed entry: ``predict_action`` returns entries
         [action_start : action_start + n_action_steps] (0 here, 1 in DynaGuide).
     down_dims: UNet channel widths per level; horizon must divide by 2 ** (levels - 1).
+    objective: "ddpm" (the UNet predicts the noise of a DDPM-noised chunk, sampled by
+        :class:`ldmg.sampler.GuidedDDIMSampler`) or "flow" (flow matching on the linear path
+        x_t = t x1 + (1 - t) x0 with the data at t = 1, x0 ~ N(0, I): the UNet predicts the
+        velocity x1 - x0 at the model time t, embedded as t * num_train_timesteps; sampled by
+        :class:`ldmg.flow.GuidedFlowSampler` with ``schedule.num_inference_steps`` steps).
     """
 
     obs_type: str = "state"
@@ -61,9 +67,11 @@ class PolicyConfig:
     image_channels: int = 3
     image_feature_dim: int = 64
     schedule: NoiseScheduleConfig = field(default_factory=NoiseScheduleConfig)
+    objective: str = "ddpm"
 
     def __post_init__(self) -> None:
         check_choice("obs_type", self.obs_type, ("state", "image"))
+        check_choice("objective", self.objective, OBJECTIVES)
         check_int("obs_dim", self.obs_dim, 1, 4096)
         check_int("action_dim", self.action_dim, 1, 64)
         check_int("obs_horizon", self.obs_horizon, 1, 16)
@@ -98,10 +106,12 @@ class PolicyConfig:
 
 
 class DiffusionPolicy(nn.Module):
-    """Epsilon-predicting diffusion policy over action chunks.
+    """Diffusion policy over action chunks: epsilon-predicting (``objective="ddpm"``) or a
+    flow-matching velocity model (``objective="flow"``).
 
-    Use :meth:`compute_loss` to train, :meth:`predict_action` to act, and :meth:`denoise`
-    as the ``model`` callable of :class:`ldmg.sampler.GuidedDDIMSampler`.
+    Use :meth:`compute_loss` to train, :meth:`predict_action` to act, :meth:`denoise` as
+    the ``model`` callable of :class:`ldmg.sampler.GuidedDDIMSampler` and :meth:`velocity`
+    as the one of :class:`ldmg.flow.GuidedFlowSampler`.
     """
 
     def __init__(self, config: PolicyConfig | None = None) -> None:
@@ -157,15 +167,30 @@ class DiffusionPolicy(nn.Module):
             k = k.expand(x.shape[0])
         return self.unet(x, k.to(x.device), cond["global_cond"])
 
+    def velocity(self, x: Tensor, t: Tensor, cond: dict[str, Any]) -> Tensor:
+        """Flow velocity (``objective="flow"``): x (B, T, Da) on the linear path at model time
+        t (B,) or () in [0, 1], data at t = 1 -> dx/dt (B, T, Da)."""
+        if t.ndim == 0:
+            t = t.expand(x.shape[0])
+        k = t.to(device=x.device, dtype=torch.float32) * self.config.schedule.num_train_timesteps
+        return self.unet(x, k, cond["global_cond"])
+
     def compute_loss(
         self, batch: dict[str, Any], generator: torch.Generator | None = None
     ) -> Tensor:
-        """Denoising loss on a batch with "obs" (see :class:`PolicyConfig`) and "action"
-        (B, T, Da) in [-1, 1]: MSE of the predicted noise (or sample) at k ~ U{0..K-1}."""
+        """Training loss on a batch with "obs" (see :class:`PolicyConfig`) and "action"
+        (B, T, Da) in [-1, 1]. "ddpm": MSE of the predicted noise (or sample) at k ~
+        U{0..K-1}; "flow": MSE of the predicted velocity x1 - x0 at t ~ U[0, 1)."""
         action = batch["action"].float()
         b = action.shape[0]
         dev = action.device
         cond = self.encode_obs(batch["obs"])
+        if self.config.objective == "flow":
+            t = torch.rand((b,), generator=generator, device=dev)
+            noise = torch.randn(action.shape, generator=generator, device=dev)
+            tt = t[:, None, None]
+            pred = self.velocity(tt * action + (1.0 - tt) * noise, t, {"global_cond": cond})
+            return F.mse_loss(pred, action - noise)
         k = torch.randint(
             0, self.config.schedule.num_train_timesteps, (b,), generator=generator, device=dev
         )
@@ -176,6 +201,18 @@ class DiffusionPolicy(nn.Module):
         return F.mse_loss(pred, target)
 
     # -- acting ---------------------------------------------------------------------------
+    def default_sampler(self, guidance: Any = None) -> Any:
+        """The sampler of this policy's objective on its schedule, with ``guidance`` (a
+        :class:`ldmg.sampler.GuidanceConfig`; None: unguided)."""
+        if self.config.objective == "flow":
+            from ldmg.flow import FlowConfig, GuidedFlowSampler
+
+            flow = FlowConfig(num_steps=self.config.schedule.num_inference_steps)
+            return GuidedFlowSampler(flow, guidance, schedule=self.config.schedule)
+        from ldmg.sampler import GuidedDDIMSampler
+
+        return GuidedDDIMSampler(self.config.schedule, guidance)
+
     @torch.no_grad()
     def predict_action(
         self,
@@ -188,21 +225,20 @@ class DiffusionPolicy(nn.Module):
         """Sample an action chunk for ``obs`` (B, To, Do) (or the image dict).
 
         ``sampler`` defaults to an unguided :class:`ldmg.sampler.GuidedDDIMSampler` on the
-        policy's schedule; ``scorer`` (e.g. a ClassifierScorer) is handed to the sampler,
+        policy's schedule (a :class:`ldmg.flow.GuidedFlowSampler` with as many Euler steps for
+        a flow policy); ``scorer`` (e.g. a ClassifierScorer) is handed to the sampler,
         which enables grad where it needs it. Returns ``action`` (B, Ta, Da), the executed
         part (entries ``action_start ... action_start + Ta - 1``), and ``action_pred``
         (B, T, Da), the whole chunk, and ``denoiser_calls``, the sampler's count (plus
         ``diagnostics``).
         """
         if sampler is None:
-            from ldmg.sampler import GuidedDDIMSampler
-
-            sampler = GuidedDDIMSampler(self.config.schedule)
+            sampler = self.default_sampler()
         cond = self.make_cond(obs)
         b = cond["global_cond"].shape[0]
         shape = (b, self.config.horizon, self.config.action_dim)
         out = sampler.sample(
-            self.denoise,
+            self.velocity if self.config.objective == "flow" else self.denoise,
             cond,
             shape,
             scorer=scorer,

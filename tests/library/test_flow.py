@@ -2,7 +2,7 @@
 closed form on a Gaussian mixture, the same rule output as DDIM, autograd under
 inference_mode, config validation.
 
-``python tests/test_flow.py`` prints the measurement that chose ``FlowConfig.score_on``'s
+``python tests/library/test_flow.py`` prints the measurement that chose ``FlowConfig.score_on``'s
 default (the table of ldmg.flow's docstring).
 """
 
