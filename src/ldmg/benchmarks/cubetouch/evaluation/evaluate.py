@@ -20,6 +20,7 @@ from ldmg.benchmarks.cubetouch.evaluation.rollout import (
     METHODS,
     STRATEGY_METHODS,
     EvalSettings,
+    check_sampler,
     run_cell,
     run_cell_spec,
 )
@@ -262,6 +263,7 @@ def run(cmd: EvalCommand) -> int:
     if is_lerobot_spec(cmd.policy):
         _check_lerobot(cmd, methods)
     policy, classifier, ckpts = load_models(cmd.policy, cmd.classifier)
+    check_sampler(policy, settings)
     if is_lerobot_spec(cmd.policy):
         policy.check_classifier(classifier)
     factory = build_scorer_factory(cmd.scorer)  # None for --scorer classifier and oracle

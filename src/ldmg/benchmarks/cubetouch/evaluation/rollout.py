@@ -88,6 +88,8 @@ class EvalSettings:
     layout_shuffle: bool = True  # apply the layout's own shuffle
     n_samples: int = 10  # N of best_of_n
     mcmc_steps: int = 3  # MCMC steps per level of itps
+    sampler: Literal["ddim", "flow"] = "ddim"  # the policy's sampler (its checkpoint's kind)
+    flow_score_on: Literal["x", "x1_hat"] = "x"  # under --sampler flow: what the scorer sees
 
     @classmethod
     def for_protocol(cls, protocol: str | ProtocolConfig, **overrides: Any) -> EvalSettings:
@@ -150,6 +152,30 @@ def make_scorer(classifier: torch.nn.Module, layout: Layout) -> ClassifierScorer
     return ClassifierScorer(classifier_fn, layout.target_index, layout.avoid_indices)
 
 
+def check_sampler(policy: Any, settings: EvalSettings) -> None:
+    """Refuse a policy whose objective is not ``settings.sampler``'s (one-line message)."""
+    objective = getattr(policy.config, "objective", "ddpm")
+    if (objective == "flow") != (settings.sampler == "flow"):
+        kind = "a flow-matching" if objective == "flow" else "an epsilon (DDPM)"
+        want = "flow" if objective == "flow" else "ddim"
+        raise ValueError(
+            f"--sampler {settings.sampler}: the policy is {kind} checkpoint; use --sampler {want}"
+        )
+
+
+def make_sampler(policy: Any, guidance: GuidanceConfig, settings: EvalSettings) -> Any:
+    """The sampler of ``policy``'s objective with ``guidance`` (checked against
+    ``settings.sampler``)."""
+    check_sampler(policy, settings)
+    if settings.sampler == "flow":
+        from ldmg.flow import FlowConfig, GuidedFlowSampler
+
+        steps = policy.config.schedule.num_inference_steps
+        flow = FlowConfig(num_steps=steps, score_on=settings.flow_score_on)
+        return GuidedFlowSampler(flow, guidance, schedule=policy.config.schedule)
+    return GuidedDDIMSampler(policy.config.schedule, guidance)
+
+
 def run_cell(
     policy: Any,
     classifier: torch.nn.Module | None,
@@ -206,7 +232,7 @@ def run_cell(
     ep = run_episodes(
         env_factory,
         policy,
-        GuidedDDIMSampler(policy.config.schedule, guidance),
+        make_sampler(policy, guidance, settings),
         runs,
         seed,
         n_exec=n_exec,
