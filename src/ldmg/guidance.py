@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, ClassVar, Literal, overload
+from typing import Any, ClassVar, Literal, cast, overload
 
 import torch
 from torch import Tensor
@@ -506,7 +506,7 @@ def register_rule(
             if getattr(have, "function", None) is not rule:
                 raise ValueError(f"rule {name!r} is already registered")
             return Rule(name, have)
-        cls = _function_rule(name, rule, summary, needs_posterior)
+        cls = _function_rule(name, cast(RuleFn, rule), summary, needs_posterior)
     else:
         raise ValueError(f"rule must be a GuidanceRule subclass or a function, got {rule!r}")
     _REGISTRY[name] = cls

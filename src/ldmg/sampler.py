@@ -53,13 +53,14 @@ import copy
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol, cast
 
 import torch
 from torch import Tensor
 
 from ldmg.guidance import (
     GuidanceRule,
+    Negatives,
     check_negatives,
     check_rho,
     cosine,
@@ -533,7 +534,7 @@ class LevelLoop:
         return x
 
     def _diagnose(self, level: Any, r: int, s: Scores, g: Tensor, kind: str) -> StepDiagnostics:
-        fneg = negative_flow(s.dist, s.dist_grad, self.guidance.negatives)
+        fneg = negative_flow(s.dist, s.dist_grad, cast(Negatives, self.guidance.negatives))
         return StepDiagnostics(
             k=self.process.k(level),
             repeat=r,
@@ -611,7 +612,7 @@ class BestOfNStrategy(SamplingStrategy):
             x = loop.run(init(), levels, self)
             s = loop.process.clean_scores(loop.scorer, x, loop.cond)
             loop.scorer_calls += 1
-            d = objective(s.d_pos, s.dist, loop.guidance.negatives)  # (B,)
+            d = objective(s.d_pos, s.dist, cast(Negatives, loop.guidance.negatives))  # (B,)
             if best is None or best_score is None:
                 best, best_score = x, d
             else:

@@ -52,7 +52,7 @@ class NoiseScheduleConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def ddpm(self) -> DDPMScheduler:
+    def ddpm(self) -> Any:  # a diffusers DDPMScheduler
         """The training scheduler (``add_noise`` with the same alpha_bar as sampling)."""
         return DDPMScheduler(
             num_train_timesteps=self.num_train_timesteps,
@@ -61,7 +61,7 @@ class NoiseScheduleConfig:
             prediction_type=self.prediction_type,
         )
 
-    def ddim(self) -> DDIMScheduler:
+    def ddim(self) -> Any:  # a diffusers DDIMScheduler
         """The sampling scheduler, with its inference timesteps already set."""
         sched: Any = DDIMScheduler(
             num_train_timesteps=self.num_train_timesteps,

@@ -199,7 +199,7 @@ class Steering:
             )
         if guidance.guided and scorer is None:
             raise ValueError(f"rule {guidance.rule!r} with scale {guidance.scale} needs a scorer")
-        model = getattr(policy, "diffusion", None)
+        model: Any = getattr(policy, "diffusion", None)
         for name in ("unet", "noise_scheduler"):
             if not hasattr(model, name):
                 raise ValueError(f"policy must be a LeRobot DiffusionPolicy (no diffusion.{name})")
