@@ -105,9 +105,11 @@ def run(a: LoopCommand) -> int:
         demo_norm = float(demo.norm(dim=-1).mean())
         rows = {}
         for lname, (repeats, mode) in LOOPS.items():
-            sampler = GuidedDDIMSampler(
-                cfg.schedule, GuidanceConfig(rule="none", repeats=repeats, repeat_mode=mode)
-            )
+            guidance = GuidanceConfig(rule="none", repeats=repeats, repeat_mode=mode)
+            if cfg.objective == "flow":  # the policy's own sampler (Euler, same steps)
+                sampler = policy.default_sampler(guidance)
+            else:
+                sampler = GuidedDDIMSampler(cfg.schedule, guidance)
             gen = torch.Generator().manual_seed(a.seed)
             act = policy.predict_action(obs, sampler=sampler, generator=gen)["action"]
             rows[lname] = {
@@ -151,7 +153,8 @@ def stuck_episodes(policy, runs: int, seed: int, horizon: int = 400) -> dict:
     layout = get_layout("random")
     out = {}
     for lname, substeps in (("plain DDIM (M = 1)", 1), ("same-k M = 4", 4)):
-        s = EvalSettings(substeps=substeps, horizon=horizon)
+        kind = "flow" if getattr(policy.config, "objective", "ddpm") == "flow" else "ddim"
+        s = EvalSettings(substeps=substeps, horizon=horizon, sampler=kind)
         res = run_cell(
             policy, None, layout, "none", runs, seed, s, progress=False, record_trajectories=True
         )
