@@ -98,6 +98,13 @@ TREE: dict[str, tuple[str, dict[str, tuple[str, str]]]] = {
             ),
         },
     ),
+    "report": (
+        "the docs' generated pages",
+        {
+            "build": ("ldmg.report.command", "the report from results/"),
+            "cli": ("ldmg.report.cli_reference", "the CLI reference from --help"),
+        },
+    ),
 }
 
 

@@ -309,9 +309,9 @@ def test_load_policy_round_trip(tmp_path):
         load_policy(tmp_path / "missing")
 
 
-def test_readme_steer_a_lerobot_policy_example_runs():
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Steer a LeRobot policy", 1)[1]
+def test_docs_steer_a_lerobot_policy_example_runs():
+    text = (ROOT / "docs" / "guides" / "lerobot.md").read_text()  # the README links it
+    section = text.split("# Steer a LeRobot policy", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
     out = subprocess.run(
