@@ -12,7 +12,7 @@ LEROBOT_PY ?= $(firstword $(foreach p,python3.12 $(wildcard $(HOME)/.pyenv/versi
 LEROBOT_VENV ?= $(HOME)/.cache/ldmg/venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: venv test lint typecheck format reproduce ablation clean test-lerobot lerobot-venv
+.PHONY: venv test lint typecheck format reproduce ablation clean test-lerobot lerobot-venv docs
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -69,5 +69,12 @@ reproduce: $(STAMP)
 ablation: $(STAMP)
 	$(BIN)/ldmg cubes reproduce --ablation
 
+# The docs site: regenerate the report (from results/) and the CLI reference (from each
+# command's --help), then build into site/ (gitignored); strict: any warning fails.
+docs: $(STAMP)
+	$(BIN)/ldmg report build
+	$(BIN)/ldmg report cli
+	$(BIN)/mkdocs build --strict --quiet
+
 clean:
-	rm -rf $(VENV) build *.egg-info src/*.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) site build *.egg-info src/*.egg-info .pytest_cache .ruff_cache
