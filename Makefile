@@ -74,7 +74,7 @@ ablation: $(STAMP)
 docs: $(STAMP)
 	$(BIN)/ldmg report build
 	$(BIN)/ldmg report cli
-	$(BIN)/mkdocs build --strict --quiet
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 clean:
 	rm -rf $(VENV) site build *.egg-info src/*.egg-info .pytest_cache .ruff_cache

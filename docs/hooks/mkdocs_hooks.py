@@ -32,7 +32,8 @@ def on_files(files, config):
 
 def _math(text: str) -> str:
     text = _DISPLAY.sub(lambda m: "\n" + convert(m.group(1).strip(), display="block") + "\n", text)
-    return _INLINE.sub(lambda m: convert(m.group(1).strip()), text)
+    # inline math inside a span, so that a line starting with it stays in its paragraph
+    return _INLINE.sub(lambda m: f'<span class="math">{convert(m.group(1).strip())}</span>', text)
 
 
 def on_page_markdown(markdown, page, config, files):
