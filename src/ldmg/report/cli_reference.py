@@ -112,9 +112,10 @@ def run(config: CliReferenceCommand) -> int:
         same = config.out.exists() and config.out.read_text() == page
         print(f"{config.out}: {'up to date' if same else 'differs from the command tree'}")
         return 0 if same else 1
-    config.out.parent.mkdir(parents=True, exist_ok=True)
-    config.out.write_text(page)
-    print(f"wrote {config.out}")
+    if not config.out.exists() or config.out.read_text() != page:
+        config.out.parent.mkdir(parents=True, exist_ok=True)
+        config.out.write_text(page)
+        print(f"wrote {config.out}")
     return 0
 
 
