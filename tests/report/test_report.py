@@ -40,6 +40,7 @@ def _block(name: str) -> str:
 
 def test_readme_headline_table_equals_its_results_files():
     rows = [r for r in _block("table1").splitlines() if r.startswith("| ") and "---" not in r]
+    assert all(f"`{rel}`" in _block("table1") for rel in build.HEADLINE.values())
     head, body = rows[0], rows[1:]
     cols = [c.strip() for c in head.strip("|").split("|")][1:]
     files = {p: json.loads((ROOT / rel).read_text()) for p, rel in build.HEADLINE.items()}

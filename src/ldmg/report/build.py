@@ -602,6 +602,23 @@ def _first_env(obj: Any) -> dict[str, Any] | None:
     return None
 
 
+def headline_settings(root: Path) -> list[str]:
+    """What each protocol's headline column ran with, read from its file."""
+    names = verdict.policy_names(root)
+    out = []
+    for p, rel in HEADLINE.items():
+        cfg = load(root, rel)["config"]
+        st, cks = cfg["settings"], cfg["checkpoints"]
+        pol, clf = cks["policy"]["sha256"], cks["classifier"]["sha256"]
+        out.append(
+            f"- `{p}`: base policy `{names.get(pol, '?')}` (`{pol[:8]}`), classifier `{clf[:8]}`, "
+            f"s = {st['scale']:g}, rho = {st['rho']:g}, M = {st['substeps']} `{st['repeat']}` "
+            f"repeats, negatives `{st['negatives']}`, contact `{st['contact']}`, seed "
+            f"{cfg['seed']} (`{rel}`)"
+        )
+    return out
+
+
 def headline_table(root: Path) -> list[str]:
     """Table I at 5,000 runs per cell, both protocols: Blue% with Wilson 95% intervals."""
     data = {p: load(root, rel) for p, rel in HEADLINE.items()}
@@ -651,6 +668,8 @@ def index_page(root: Path) -> str:
         "",
         *headline_table(root),
         "",
+        *headline_settings(root),
+        "",
         "## Pages",
         "",
         *[f"- [{t}]({p})" for p, t in PAGE_TITLES.items() if p != "index.md"],
@@ -699,7 +718,7 @@ def readme_blocks(root: Path) -> dict[str, str]:
     """The README's generated blocks, by marker name."""
     _, summary = verdict_lines(root)
     return {
-        "table1": "\n".join(headline_table(root)),
+        "table1": "\n".join([*headline_table(root), "", *headline_settings(root)]),
         "verdict": " ".join(summary),
     }
 
