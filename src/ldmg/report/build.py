@@ -635,8 +635,10 @@ def headline_table(root: Path) -> list[str]:
     for m in methods:
         vals = []
         for p, lay in cols:
-            c = next((c for c in data[p]["cells"] if c["method"] == m and c["layout"] == lay), None)
-            vals.append("–" if c is None else with_ci(c["rates"]["blue"], c["ci95"]["blue"], 1))
+            found = [c for c in data[p]["cells"] if c["method"] == m and c["layout"] == lay]
+            vals.append(
+                with_ci(found[0]["rates"]["blue"], found[0]["ci95"]["blue"], 1) if found else "–"
+            )
         lines.append(f"| {label(m)} | " + " | ".join(vals) + " |")
     return lines
 
@@ -723,6 +725,10 @@ def readme_blocks(root: Path) -> dict[str, str]:
     }
 
 
+def _replacer(body: str) -> Callable[[re.Match[str]], str]:
+    return lambda m: m.group(1) + body + "\n" + m.group(2)
+
+
 def splice(text: str, blocks: dict[str, str]) -> str:
     """``text`` with each ``<!-- report:NAME -->`` ... ``<!-- /report:NAME -->`` block's body
     replaced by ``blocks[NAME]``; a missing marker is an error."""
@@ -730,5 +736,5 @@ def splice(text: str, blocks: dict[str, str]) -> str:
         pat = re.compile(rf"(<!-- report:{name} -->\n)(?:.*?\n)?(<!-- /report:{name} -->)", re.S)
         if not pat.search(text):
             raise ValueError(f"README has no <!-- report:{name} --> block")
-        text = pat.sub(lambda m, body=body: m.group(1) + body + "\n" + m.group(2), text)
+        text = pat.sub(_replacer(body), text)
     return text

@@ -135,13 +135,13 @@ def outcome_table(
         for i, o in enumerate(outs):
             vals = []
             for lay in lays:
-                c = by_layout.get(lay)
-                if c is None:
+                cell = by_layout.get(lay)
+                if cell is None:
                     vals.append("–")
                 elif i == 0 or ci_all:
-                    vals.append(with_ci(c["rates"].get(o, 0.0), c["ci95"].get(o, (0, 0)), d))
+                    vals.append(with_ci(cell["rates"].get(o, 0.0), cell["ci95"].get(o, (0, 0)), d))
                 else:
-                    vals.append(pct(c["rates"].get(o, 0.0), d))
+                    vals.append(pct(cell["rates"].get(o, 0.0), d))
             entries.append(" / ".join(vals))
         lines.append(f"| {name} | " + " | ".join(entries) + " |")
     return lines

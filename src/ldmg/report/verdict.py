@@ -238,7 +238,9 @@ def readings(root: Path) -> list[Reading]:
     data = load(root, LEROBOT_FILE)
     for group in sorted(data):
         block = data[group]
-        pol = next((c.get("policy") for c in block["configs"] if c.get("policy")), {}) or {}
+        pol: dict[str, Any] = next(
+            (c["policy"] for c in block["configs"] if isinstance(c.get("policy"), dict)), {}
+        )
         sha = pol.get("sha256")
         pname = "LeRobot DiffusionPolicy" if pol.get("kind") == "lerobot" else None
         policy = f"{pname} ({_short_sha(sha)})" if pname else _policy(names, sha)
