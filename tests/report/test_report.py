@@ -61,8 +61,10 @@ def test_readme_headline_table_equals_its_results_files():
             rate, lo, hi = (
                 float(x) for x in re.match(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", text).groups()
             )
-            assert rate == round(100 * cell["rates"]["blue"], 1)
-            assert (lo, hi) == tuple(round(100 * x, 1) for x in cell["ci95"]["blue"])
+            # what is shown is the file's number rounded to one decimal
+            values = (cell["rates"]["blue"], *cell["ci95"]["blue"])
+            for shown, value in zip((rate, lo, hi), values, strict=True):
+                assert abs(shown - 100 * value) <= 0.05 + 1e-9, (method, col, shown, value)
             checked += 1
     assert checked == 4 * len(body) and len(body) >= 4
 

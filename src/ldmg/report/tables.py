@@ -60,8 +60,10 @@ def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
 
 
 def pct(x: float, decimals: int) -> str:
-    """``x`` (a fraction) as a percentage with ``decimals`` decimals."""
-    return f"{100 * x:.{decimals}f}"
+    """``x`` (a fraction) as a percentage with ``decimals`` decimals, halves rounded up as
+    the harness's tables do (``ldmg.harness.stats.pct``: 50.5 -> "51")."""
+    scale = 10**decimals
+    return f"{math.floor(100.0 * x * scale + 0.5 + 1e-9) / scale:.{decimals}f}"
 
 
 def decimals_for(runs: int) -> int:
