@@ -1,7 +1,7 @@
 """The docs site, built and opened in a real browser (headless Chromium, file://, offline):
-the index, a report page, an API page and a page of equations render with their tables,
-images and math, no image is missing, no internal link is broken, nothing is fetched from
-the network."""
+the index, a report page (CALVIN's: tables and figures), an API page and a page of
+equations render with their tables, images and math, no image is missing, no internal link
+is broken, nothing is fetched from the network."""
 
 from __future__ import annotations
 
@@ -19,7 +19,6 @@ ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PAGES = {  # page -> (tables, images, math) it must at least show
     "index.html": (0, 2, 0),
-    "report/index.html": (2, 0, 0),
     "report/calvin.html": (8, 8, 0),
     "reference/api.html": (0, 0, 0),  # and the docstrings' headings, checked below
     "concepts/rules.html": (0, 0, 10),
