@@ -77,6 +77,18 @@ TABLE1 = [
         "results/table1_200/ldmg_s28k_seed1_none_ddim/results.json",
         "its plain-DDIM row",
     ),
+    (
+        "ldmg",
+        200,
+        "results/table1_200/flow_s16k_seed1_m1/results.json",
+        "the flow-matching policy flow_s16k_seed1, guided flow sampler, M = 1 (its control loop)",
+    ),
+    (
+        "ldmg",
+        200,
+        "results/table1_200/ldmg_s28k_seed1_m1/results.json",
+        "policy size_s28k_seed1 under DDIM with M = 1, beside the flow table",
+    ),
     ("ldmg", 200, "results/table1_200/ldmg_s28k/results.json", "policy size_s28k"),
     ("ldmg", 200, "results/table1_200/ldmg_s28k_none_ddim/results.json", "its plain-DDIM row"),
     ("ldmg", 200, "results/table1_200/ldmg/results.json", "the 10k-step policy"),

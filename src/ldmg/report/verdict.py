@@ -17,6 +17,8 @@ EVAL_FILES = [
     "results/table1_200/ldmg/results.json",
     "results/table1_200/ldmg_s28k/results.json",
     "results/table1_200/ldmg_s28k_seed1/results.json",
+    "results/table1_200/ldmg_s28k_seed1_m1/results.json",
+    "results/table1_200/flow_s16k_seed1_m1/results.json",
     "results/table1_5000/ldmg_s28k_seed1/results.json",
     "results/table1_5000/ldmg_s28k_seed1_s0.5_cube_blockade/results.json",
     "results/table1_5000/ldmg_s28k_seed1_s0.5_diagonal/results.json",
