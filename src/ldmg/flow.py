@@ -10,7 +10,8 @@ is called in its own convention (``FlowConfig.convention``):
   ``v = dx/dt ~ x0 - x1`` (noise minus actions); sign = -1 below.
 
 With N = ``num_steps``, t_i = i / N (data at 1) or 1 - i / N (data at 0), i = 0 .. N, and
-dt_i = t_{i+1} - t_i. Unguided, Euler is exactly ``x <- x + dt_i * v(x, t_i)`` and Heun is
+dt_i = t_{i+1} - t_i (or a grid given as ``GuidedFlowSampler(times=...)``, e.g. a policy's
+own float32 linspace). Unguided, Euler is exactly ``x <- x + dt_i * v(x, t_i)`` and Heun is
 ``x' = x + dt_i * v1``, ``x <- x + (0.5 * dt_i) * (v1 + v(x', t_{i+1}))``, v1 = v(x, t_i).
 The model is called as ``model(x (B, T, Da), t (B,) float of x's dtype, cond) -> v``.
 
@@ -88,9 +89,10 @@ forward) run with autograd even under ``torch.inference_mode()``
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal, NamedTuple
 
@@ -196,9 +198,8 @@ class FlowProcess:
 
     def __init__(self, sampler: GuidedFlowSampler) -> None:
         flow = sampler.flow
-        n = flow.num_steps
         self.flow = flow
-        self.taus = [i / n for i in range(n + 1)]
+        self.taus = sampler.taus
         self.times = sampler.times
         self.sign = 1.0 if flow.convention == "data_at_1" else -1.0
         self.alphas_cumprod = sampler.schedule.ddpm().alphas_cumprod
@@ -306,6 +307,11 @@ class GuidedFlowSampler:
     scorer: ``scorer(x, k (B,) long, cond) -> ldmg.scorers.Scores`` (needed when guided);
     what x and k are: ``FlowConfig.score_on``. schedule: the DDPM schedule that maps a flow
     time to the scorer's timestep (the noise-augmented classifier's training schedule).
+    times: the model-time grid t_0 .. t_N (N = ``flow.num_steps``) to integrate on instead of
+    the default i / N (data at 1) or 1 - i / N (data at 0), e.g. a policy's own float32
+    ``torch.linspace`` grid, so that unguided sampling is that policy's integration bit for
+    bit; it must run from noise to data (increasing for data at 1, decreasing for data at 0)
+    within [0, 1], and then tau_i = t_i (data at 1) or 1 - t_i (data at 0).
     """
 
     def __init__(
@@ -313,15 +319,28 @@ class GuidedFlowSampler:
         flow: FlowConfig | None = None,
         guidance: GuidanceConfig | None = None,
         schedule: NoiseScheduleConfig | None = None,
+        times: Sequence[float] | None = None,
     ) -> None:
         self.flow = flow or FlowConfig()
         self.guidance = guidance or GuidanceConfig(rule="none", repeats=1)
         self.schedule = schedule or NoiseScheduleConfig()
         n = self.flow.num_steps
-        if self.flow.convention == "data_at_1":
-            self.times = [i / n for i in range(n + 1)]
-        else:
-            self.times = [1.0 - i / n for i in range(n + 1)]
+        at_1 = self.flow.convention == "data_at_1"
+        if times is None:
+            self.taus = [i / n for i in range(n + 1)]
+            self.times = list(self.taus) if at_1 else [1.0 - i / n for i in range(n + 1)]
+            return
+        grid = [float(t) for t in times]
+        taus = grid if at_1 else [1.0 - t for t in grid]
+        if len(grid) != n + 1:
+            raise ValueError(f"times must have num_steps + 1 = {n + 1} entries, got {len(grid)}")
+        monotone = all(a < b for a, b in itertools.pairwise(taus))
+        if not (monotone and taus[0] >= 0.0 and taus[-1] <= 1.0):
+            raise ValueError(
+                f"times must run from noise to data within [0, 1] ({self.flow.convention}): "
+                f"{'increasing' if at_1 else 'decreasing'}, got {grid[0]} .. {grid[-1]}"
+            )
+        self.times, self.taus = grid, taus
 
     def sample(
         self,

@@ -93,6 +93,31 @@ def test_heun_unguided_is_the_plain_heun_scheme(convention):
     assert out.denoiser_calls == 10
 
 
+@pytest.mark.parametrize("convention", ["data_at_1", "data_at_0"])
+def test_a_given_time_grid_is_integrated_as_given(convention):
+    # a policy's own float32 linspace grid (LeRobot's flow policies integrate on one): 96 of
+    # the 101 points of linspace(0, 1, 101) differ from i / 100 as Python floats
+    grid = torch.linspace(0, 1, 8, dtype=torch.float32).tolist()
+    if convention == "data_at_0":
+        grid = grid[::-1]
+    assert grid != times(7, convention)
+    model = mlp_velocity(2)
+    x0 = torch.randn(3, 16, 2, generator=torch.Generator().manual_seed(4))
+    flow = FlowConfig(num_steps=7, convention=convention)
+    cfg = GuidanceConfig(rule="ldmg", scale=0.0, repeats=1)
+    scorer = ClassifierScorer(linear_classifier(), 0, [1, 2, 3])
+    sampler = GuidedFlowSampler(flow, cfg, times=grid)
+    out = sampler.sample(model, None, x0.shape, scorer=scorer, x_init=x0)
+    with torch.no_grad():
+        assert torch.equal(out.actions, plain_euler(model, x0, grid))
+    assert sampler.times == grid
+    assert sampler.taus == (grid if convention == "data_at_1" else [1.0 - t for t in grid])
+    with pytest.raises(ValueError, match="num_steps \\+ 1 = 8 entries"):
+        GuidedFlowSampler(flow, times=grid[:-1])
+    with pytest.raises(ValueError, match="noise to data"):
+        GuidedFlowSampler(flow, times=grid[::-1])
+
+
 # -- (2) mode shares against the closed form on a 2D Gaussian mixture ------------------------
 
 MU = torch.tensor([[-1.5, 0.0], [1.5, 0.0]])
