@@ -1,4 +1,5 @@
-"""Steer a LeRobot ``DiffusionPolicy`` with any ldmg scorer and rule.
+"""Steer a LeRobot ``DiffusionPolicy`` (:func:`steer`) or flow-matching policy
+(:func:`steer_flow`) with any ldmg scorer and rule.
 
 The ``lerobot`` extra (Python >= 3.12) installs LeRobot. Nothing here imports lerobot when
 this package is imported: :func:`steer` works on the policy object it is given, and only
@@ -15,12 +16,15 @@ from ldmg.integrations.lerobot.steer import (
     load_policy,
     steer,
 )
+from ldmg.integrations.lerobot.steer_flow import FlowSteering, steer_flow
 
 __all__ = [
     "ActionUnitsScorer",
+    "FlowSteering",
     "LeRobotCond",
     "Steering",
     "action_unnormalizer",
     "load_policy",
     "steer",
+    "steer_flow",
 ]
