@@ -49,7 +49,8 @@ $(LEROBOT_STAMP): pyproject.toml Makefile
 	touch $@
 
 test-lerobot: $(LEROBOT_STAMP)
-	PYTHONPATH=src $(LEROBOT_VENV)/bin/python -m pytest tests/integrations/test_lerobot.py
+	PYTHONPATH=src $(LEROBOT_VENV)/bin/python -m pytest tests/integrations/test_lerobot.py \
+	  tests/integrations/test_lerobot_flow.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
