@@ -1,7 +1,7 @@
 """LeRobot flow-matching policies steered through their integration (issue 30, part 4):
 a tiny random ``multi_task_dit`` with ``objective="flow_matching"``, built offline (its CLIP
 text encoder is a tiny random ``CLIPTextModel`` saved to a local path whose name contains
-"clip"; no hub weights, no tokenizer: the language tokens are given in the batch).
+"clip", with a tiny CLIPTokenizer beside it for LeRobot's preprocessor; no hub weights).
 
 Runs in the LeRobot environment (``make test-lerobot``); skipped where LeRobot or
 transformers is missing.
@@ -10,6 +10,7 @@ transformers is missing.
 from __future__ import annotations
 
 import contextlib
+import json
 
 import pytest
 import torch
@@ -20,10 +21,19 @@ pytest.importorskip("transformers")
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.multi_task_dit.configuration_multi_task_dit import MultiTaskDiTConfig
 from lerobot.policies.multi_task_dit.modeling_multi_task_dit import MultiTaskDiTPolicy
-from transformers import CLIPTextConfig, CLIPTextModel
+from lerobot.policies.multi_task_dit.processor_multi_task_dit import (
+    make_multi_task_dit_pre_post_processors,
+)
+from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 
 from ldmg import FlowConfig, GuidanceConfig, GuidedFlowSampler, LatentDynamicsScorer
-from ldmg.integrations.lerobot import LeRobotCond, steer, steer_flow
+from ldmg.integrations.lerobot import (
+    ActionUnitsScorer,
+    LeRobotCond,
+    action_unnormalizer,
+    steer,
+    steer_flow,
+)
 
 STATE, DA, HORIZON, STEPS = 3, 2, 8, 6
 
@@ -46,6 +56,15 @@ def clip_dir(tmp_path_factory):
         pad_token_id=1,
     )
     CLIPTextModel(text).save_pretrained(path)
+    # and a tiny CLIP tokenizer beside it (LeRobot's preprocessor loads one by the same name):
+    # the special tokens and the 26 letters; anything else is <|endoftext|>
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    vocab.update({c + "</w>": 2 + i for i, c in enumerate("abcdefghijklmnopqrstuvwxyz")})
+    (path.parent / "vocab.json").write_text(json.dumps(vocab))
+    (path.parent / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(path.parent / "vocab.json"), str(path.parent / "merges.txt")).save_pretrained(
+        path
+    )
     return str(path)
 
 
@@ -66,6 +85,7 @@ def tiny_dit(clip_dir: str, seed: int = 0, **overrides) -> MultiTaskDiTPolicy:
         "dropout": 0.0,
         "text_encoder_name": clip_dir,
         "vision_encoder_name": clip_dir,
+        "tokenizer_max_length": 16,
         "input_features": {"observation.state": state},
         "output_features": {"action": PolicyFeature(type=FeatureType.ACTION, shape=(DA,))},
         "device": "cpu",
@@ -235,3 +255,34 @@ def test_non_flow_policies_are_refused_in_one_line(clip_dir, policy):
         steer_flow(policy, None, cfg, score_on="eps")
     with steer_flow(policy, None, cfg), pytest.raises(ValueError, match="already"):
         steer_flow(policy, None, cfg).attach()
+
+
+def test_lerobots_own_processors_around_a_steered_flow_policy(policy):
+    # the tiny CLIP directory also holds a tiny CLIPTokenizer, so LeRobot's own preprocessor
+    # tokenises the task string offline; the scorer works in action units through LeRobot's
+    # postprocessor (action_unnormalizer + ActionUnitsScorer)
+    stats = {
+        "observation.state": {"min": -torch.ones(STATE), "max": torch.ones(STATE)},
+        "action": {"min": torch.tensor([-2.0, -1.0]), "max": torch.tensor([2.0, 3.0])},
+    }
+    pre, post = make_multi_task_dit_pre_post_processors(policy.config, dataset_stats=stats)
+    target = torch.tensor([1.5, -0.5])  # action units
+
+    def run(cfg=None, scorer=None, **kw):
+        torch.manual_seed(2)
+        policy.reset()
+        st = None if cfg is None else steer_flow(policy, scorer, cfg, **kw)
+        with st if st is not None else contextlib.nullcontext(), torch.inference_mode():
+            acts = []
+            for t in range(4):
+                obs = {"observation.state": torch.full((STATE,), 0.1 * t), "task": "touch it"}
+                acts.append(post(policy.select_action(pre(obs))))
+        return torch.cat(acts)  # (4, Da): one chunk in action units
+
+    base = run()
+    assert torch.equal(run(GuidanceConfig(rule="none", repeats=1), NeverCalled()), base)
+    unnormalize = action_unnormalizer(post)
+    scorer = ActionUnitsScorer(end_scorer(target.tolist()), None)
+    cfg = GuidanceConfig(rule="positive", scale=1.0, repeats=1)
+    moved = run(cfg, scorer, unnormalize=unnormalize)
+    assert (moved[-1] - target).norm() < (base[-1] - target).norm() - 0.05, (base, moved)
