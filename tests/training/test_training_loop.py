@@ -212,7 +212,7 @@ def test_cli_config_from_a_shipped_checkpoint_reproduces_its_training_config():
 
     # Fields added after the shipped checkpoints were trained, at the values they trained with.
     added = {
-        "policy": {"chunk_start": 0, "action_start": 0},
+        "policy": {"chunk_start": 0, "action_start": 0, "objective": "ddpm"},
         "classifier": {"chunk_start": 0},
     }
     added_top = {"policy": {"permute_cubes": False}, "classifier": {}}
