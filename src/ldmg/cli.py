@@ -89,6 +89,10 @@ TREE: dict[str, tuple[str, dict[str, tuple[str, str]]]] = {
         {
             "rules": ("ldmg.bench.rules", "the guidance rules and one guided DDIM step"),
             "rollouts": ("ldmg.bench.rollouts", "batched rollouts against one at a time"),
+            "denoiser": (
+                "ldmg.bench.denoiser",
+                "the UNet's GFLOP/s against the same thread's GEMM",
+            ),
             "oracle": ("ldmg.bench.oracle", "one oracle-guided denoiser call"),
             "render": ("ldmg.bench.render", "rendering the latent cache's frames"),
             "backends": ("ldmg.bench.backends", "the vector backend against pymunk"),
