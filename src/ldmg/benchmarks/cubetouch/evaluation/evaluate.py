@@ -103,7 +103,9 @@ class EvalCommand:
     diagnostics: bool = False
     """also save per-denoiser-call diagnostics to OUT/diagnostics.npz"""
     threads: int = 0
-    """torch threads (0: torch's default)"""
+    """torch threads (0, the default: one; torch's own default, a thread per core, waits for
+    its threads at every op and runs many times slower beside busy processes, issue 32; the
+    counts do not depend on it)"""
     progress: bool = True
     """show progress bars"""
     config: Path | None = None
@@ -253,8 +255,7 @@ def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[
 
 def run(cmd: EvalCommand) -> int:
     methods = cmd.method_list
-    if cmd.threads:
-        torch.set_num_threads(cmd.threads)
+    torch.set_num_threads(cmd.threads or 1)
     layouts = [get_layout(lay) for lay in cmd.layout]
     names = [lay.name for lay in layouts]
     if len(set(names)) != len(names):

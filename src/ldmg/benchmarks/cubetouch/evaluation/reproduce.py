@@ -99,7 +99,9 @@ class ReproduceCommand:
     shard: Annotated[str, tyro.conf.arg(metavar="I/N")] = "0/1"
     """with --ablation: run every N-th cell starting at I, as I/N (parallel runs)"""
     threads: int = 0
-    """torch threads (0: torch's default)"""
+    """torch threads (0, the default: one; torch's own default, a thread per core, waits for
+    its threads at every op and runs many times slower beside busy processes, issue 32; the
+    counts do not depend on it)"""
     progress: bool = True
     """show progress bars"""
     config: Path | None = None
@@ -534,8 +536,7 @@ def ablation_table(cells: list[dict], runs: int, wall_s: float) -> str:
 
 
 def run(args: ReproduceCommand) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or 1)
     return ablation_main(args) if args.ablation else reproduce_main(args)
 
 
