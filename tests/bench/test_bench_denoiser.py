@@ -32,13 +32,15 @@ def test_bench_denoiser_writes_its_report(tiny, tmp_path, capsys):
         "today (eager)",
         "fast (channels-last matmul)",
         "TorchScript trace + freeze",
+        "fast's matrix products alone (a bound)",
     }
     assert r["mflop_per_sample"] > 0 and r["gemm"]["gflops"] > 0
-    for per in r["paths"].values():
+    for name, per in r["paths"].items():
         assert set(per) == {"1", "4"}
         for v in per.values():
             assert v["ms"] > 0 and v["fraction_of_gemm"] > 0
-            assert v["max_abs_diff_to_today"] < 1e-4
+            diff = v["max_abs_diff_to_today"]
+            assert diff is None if "alone" in name else diff < 1e-4
     assert r["paths"]["today (eager)"]["4"]["max_abs_diff_to_today"] == 0.0
     assert abs(sum(v for k, v in r["op_split"].items() if k != "batch") - 1) < 1e-6
     m = r["machine_before"]

@@ -187,11 +187,43 @@ def op_split(fn: Callable[..., Any], args: tuple[Any, ...], reps: int = 3) -> di
     return {f: v / total for f, v in shares.items()} if total > 0 else shares
 
 
+def gemm_shapes(fn: Callable[..., Any], args: tuple[Any, ...]) -> list[tuple[int, int, int]]:
+    """(M, K, N) of every matrix product (aten::mm, aten::addmm) one call of ``fn(*args)``
+    runs, from torch.profiler's recorded shapes."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.no_grad(), profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn(*args)
+    shapes = []
+    for ev in prof.events():
+        if ev.name in ("aten::mm", "aten::addmm"):
+            a, b = ev.input_shapes[-2:] if ev.name == "aten::addmm" else ev.input_shapes[:2]
+            shapes.append((int(a[0]), int(a[1]), int(b[1])))
+    return shapes
+
+
+def gemms_alone(shapes: list[tuple[int, int, int]]) -> Callable[[], None]:
+    """One call runs a product of each of ``shapes`` on random operands (out= buffers): the
+    fast path's matrix products with nothing around them."""
+    ops = [(torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)) for m, k, n in shapes]
+
+    def call() -> None:
+        for a, b, out in ops:
+            torch.mm(a, b, out=out)
+
+    return call
+
+
 def build_paths(policy: Any, compile: bool, trace: bool, batches: tuple[int, ...]) -> dict:
     """name -> (batch -> callable(x, k, cond) of the UNet). Today's path first."""
     unet = policy.unet
     fast = FastUnet1D(unet)
     paths: dict[str, Any] = {"today (eager)": unet, "fast (channels-last matmul)": fast}
+    alone = {}
+    for b in batches:
+        call = gemms_alone(gemm_shapes(fast, denoise_inputs(policy, b)))
+        alone[b] = lambda *args, call=call: call()
+    paths["fast's matrix products alone (a bound)"] = alone
     if trace:
         traced = {}
         for b in batches:
@@ -218,12 +250,13 @@ def time_paths(
     inputs = {b: denoise_inputs(policy, b) for b in batches}
     runs: dict[str, dict[int, list[float]]] = {n: {b: [] for b in batches} for n in paths}
     gemm: list[float] = []
-    err: dict[str, dict[int, float]] = {n: {} for n in paths}
+    err: dict[str, dict[int, float | None]] = {n: {} for n in paths}
     with torch.no_grad():
         for b in batches:
             ref = policy.unet(*inputs[b])
             for name, path in paths.items():
-                err[name][b] = float((_at(path, b)(*inputs[b]) - ref).abs().max())
+                out = _at(path, b)(*inputs[b])
+                err[name][b] = None if out is None else float((out - ref).abs().max())
     for _ in range(rounds):
         gemm.append(_median(lambda: torch.mm(a, b_), mrt, threads))
         for b in batches:
@@ -394,8 +427,9 @@ def report(r: dict[str, Any]) -> str:
             f"{v['ms']:.2f}, {v['gflops']:.1f}, {100 * v['fraction_of_gemm']:.0f}%"
             for v in per.values()
         ]
-        diff = max(v["max_abs_diff_to_today"] for v in per.values())
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff:.1e} |")
+        diffs = [v["max_abs_diff_to_today"] for v in per.values()]
+        diff = "–" if None in diffs else f"{max(diffs):.1e}"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff} |")
     lines += ["", "Per-sample speed-up of the batched call over batch " + batches[0] + ":"]
     for name, per in r["per_sample_speedup"].items():
         lines.append(f"- {name}: " + ", ".join(f"{v:.1f}x at {b}" for b, v in per.items()))
