@@ -24,6 +24,7 @@ def test_bench_denoiser_writes_its_report(tiny, tmp_path, capsys):
     out = tmp_path / "r" / "bench"
     argv = ["bench", "denoiser", "--policy", str(tiny), "--batches", "1", "4", "--rounds", "1"]
     argv += ["--min-run-time", "0.01", "--rollout-runs", "0", "--out", str(out)]
+    argv += ["--contention", "--busy", "0", "--placement-batch", "4"]
     assert cli.main(argv) == 0
     r = json.loads(out.with_suffix(".json").read_text())
     md = out.with_suffix(".md").read_text()
@@ -46,6 +47,11 @@ def test_bench_denoiser_writes_its_report(tiny, tmp_path, capsys):
     m = r["machine_before"]
     assert len(m["loadavg"]) == 3 and m["torch"] == torch.__version__ and m["cpu"]
     assert r["threads"] == 1 and "load average" in md and "GFLOP/s" in md
+    c = r["contention"]
+    assert set(c["default wait policy"]) == {"1", "2"} and set(c["OMP_WAIT_POLICY=PASSIVE"]) == {
+        "2"
+    }
+    assert "OMP_WAIT_POLICY=PASSIVE" in md
 
 
 def test_flops_per_sample_is_the_conv_and_linear_count(tiny):

@@ -71,7 +71,12 @@ class DenoiserBenchCommand:
     placement: bool = False
     """also time two 1-thread worker processes against one 2-thread process"""
     placement_batch: int = 50
-    """the batch of the placement measurement"""
+    """the batch of the placement and contention measurements"""
+    contention: bool = False
+    """also time the call on 2 threads against 1 (and 2 with OMP_WAIT_POLICY=PASSIVE) beside
+    --busy single-thread busy loops started for it"""
+    busy: int = 2
+    """busy loops of the contention measurement"""
     rollout_runs: int = 50
     """episodes of the batched cell of the rollouts comparison (0: skip it)"""
     sequential_runs: int = 10
@@ -91,6 +96,8 @@ class DenoiserBenchCommand:
     def __post_init__(self) -> None:
         if not self.batches or any(isinstance(b, int) and b < 1 for b in self.batches):
             raise ValueError(f"batches must be >= 1, got {self.batches}")
+        if isinstance(self.busy, int) and self.busy < 0:
+            raise ValueError(f"busy must be >= 0, got {self.busy}")
         for name in ("threads", "rounds", "placement_batch", "sequential_runs"):
             value = getattr(self, name)
             if isinstance(value, int) and value < 1:
@@ -197,7 +204,8 @@ def gemm_shapes(fn: Callable[..., Any], args: tuple[Any, ...]) -> list[tuple[int
     shapes = []
     for ev in prof.events():
         if ev.name in ("aten::mm", "aten::addmm"):
-            a, b = ev.input_shapes[-2:] if ev.name == "aten::addmm" else ev.input_shapes[:2]
+            # addmm(bias, mat1, mat2, beta, alpha); mm(mat1, mat2)
+            a, b = ev.input_shapes[1:3] if ev.name == "aten::addmm" else ev.input_shapes[:2]
             shapes.append((int(a[0]), int(a[1]), int(b[1])))
     return shapes
 
@@ -298,6 +306,57 @@ def placement(policy_dir: Path | None, batch: int, seconds: float = 3.0) -> dict
     return out
 
 
+def _threads_worker(args: tuple[str | None, int, tuple[int, ...], int, float]) -> dict:
+    """Median seconds of the batched UNet call per thread count, interleaved rounds."""
+    policy_dir, batch, threads, rounds, mrt = args
+    policy = load_policy(policy_dir)
+    call = _no_grad(policy.unet, denoise_inputs(policy, batch))
+    times: dict[int, list[float]] = {n: [] for n in threads}
+    for _ in range(rounds):
+        for n in threads:
+            torch.set_num_threads(n)
+            times[n].append(_median(call, mrt, n))
+    return {str(n): statistics.median(ts) for n, ts in times.items()}
+
+
+def contention(
+    policy_dir: Path | None, batch: int, busy: int, rounds: int, mrt: float
+) -> dict[str, Any]:
+    """The batched call on torch's default of 2 threads against 1 thread (interleaved), and
+    on 2 threads with OMP_WAIT_POLICY=PASSIVE (OpenMP's threads sleep at once instead of
+    spinning), each in a fresh spawned process (the wait policy is read when OpenMP loads),
+    beside ``busy`` single-thread busy loops started here and stopped after."""
+    import subprocess
+    import sys
+
+    ctx = mp.get_context("spawn")
+    path = None if policy_dir is None else str(policy_dir)
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(busy)]
+    out: dict[str, Any] = {"batch": batch, "busy_loops": busy, "load_before": os.getloadavg()}
+    try:
+        for label, policy_env, threads in (
+            ("default wait policy", None, (2, 1)),
+            ("OMP_WAIT_POLICY=PASSIVE", "PASSIVE", (2,)),
+        ):
+            old = os.environ.get("OMP_WAIT_POLICY")
+            if policy_env:
+                os.environ["OMP_WAIT_POLICY"] = policy_env
+            try:
+                with ctx.Pool(1) as pool:
+                    out[label] = pool.apply(_threads_worker, ((path, batch, threads, rounds, mrt),))
+            finally:
+                if old is None:
+                    os.environ.pop("OMP_WAIT_POLICY", None)
+                else:
+                    os.environ["OMP_WAIT_POLICY"] = old
+    finally:
+        for p in loops:
+            p.kill()
+            p.wait()
+    out["load_after"] = os.getloadavg()
+    return out
+
+
 def rollouts_vs_ceiling(a: DenoiserBenchCommand, policy: Any) -> dict[str, Any]:
     """One cell batched (vector backend) against one rollout at a time (pymunk, the first
     ``sequential_runs`` episodes of the same cell), as :mod:`ldmg.bench.rollouts` runs it;
@@ -384,6 +443,10 @@ def run(a: DenoiserBenchCommand) -> int:
             "batch": a.placement_batch,
             "samples_per_s": placement(a.policy, a.placement_batch),
         }
+    if a.contention:
+        result["contention"] = contention(
+            a.policy, a.placement_batch, a.busy, a.rounds, a.min_run_time
+        )
     if a.rollout_runs:
         result["rollouts"] = rollouts_vs_ceiling(a, policy)
     torch.set_num_threads(a.threads)
@@ -452,6 +515,16 @@ def report(r: dict[str, Any]) -> str:
             f"Placement, batch {p['batch']}: "
             + ", ".join(f"{n} {v:.0f} samples/s" for n, v in p["samples_per_s"].items())
             + " (all at once on this machine's cores).",
+        ]
+    if "contention" in r:
+        c = r["contention"]
+        d, pas = c["default wait policy"], c["OMP_WAIT_POLICY=PASSIVE"]
+        lines += [
+            "",
+            f"Contention, batch {c['batch']}, beside {c['busy_loops']} busy loops (load "
+            f"{c['load_before'][0]:.1f} before, {c['load_after'][0]:.1f} after): "
+            f"{1e3 * d['2']:.1f} ms on 2 threads, {1e3 * d['1']:.1f} ms on 1 thread, "
+            f"{1e3 * pas['2']:.1f} ms on 2 threads with OMP_WAIT_POLICY=PASSIVE.",
         ]
     if "rollouts" in r:
         ro = r["rollouts"]
