@@ -111,10 +111,12 @@ def test_arguments_and_errors(tmp_path, capsys):
     assert shard_sizes(1000, 400) == [400, 400, 200]
     with pytest.raises(ValueError, match="multiple of 4"):
         shard_sizes(30, 16)
-    args = collect_mod.parse(["--episodes", "6", "--out", str(tmp_path / "x.zarr")])
+    args = collect_mod.parse(["--episodes", "8", "--out", str(tmp_path / "x.zarr")])
     assert args.workers == 2 and args.seed == 0 and args.shard_size == 500
-    assert collect_mod.run(args) == 2
-    assert "multiple of 4" in capsys.readouterr().err
+    # A bad size is refused while parsing, before any work.
+    assert collect_mod.main(["--episodes", "6", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert "--episodes: episodes must be a multiple of 4" in capsys.readouterr().err
+    assert not (tmp_path / "x.zarr.shards").exists()
     # Shards of another run are not mixed in.
     (tmp_path / "y.zarr.shards").mkdir()
     (tmp_path / "y.zarr.shards" / "manifest.json").write_text('{"seed": 9}')

@@ -17,7 +17,6 @@ after each demo's last action: its last frame, what h_theta's targets use).
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -30,7 +29,13 @@ from ldmg.benchmarks.calvin.sim.tasks import NONE, OUTCOMES
 from ldmg.benchmarks.calvin.sim.scene import INITIAL_JOINTS
 from ldmg.benchmarks.calvin.sim.skills import SKILLS, expected_task, run_skill, sample_scene
 from ldmg.harness.cli import parse_with_config
-from ldmg.harness.shards import read_replay_store, run_shards, write_replay_store
+from ldmg.harness.shards import (
+    check_store_target,
+    read_replay_store,
+    remove_shards,
+    run_shards,
+    write_replay_store,
+)
 
 __all__ = ["FORMAT_VERSION", "CollectConfig", "collect", "collect_shard", "main", "parse"]
 
@@ -188,7 +193,8 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     t0 = time.time()
     out = Path(cfg.out)
     params = cfg.run_params()
-    if out.exists():
+    check_store_target(out, cfg.overwrite)  # not a file, not a directory this tool did not make
+    if out.exists() and any(out.iterdir()):
         attrs = read_replay_store(out)["attrs"] if (out / "zarr.json").exists() else {}
         if not cfg.overwrite and attrs.get("params") == params:
             print(f"{out} is already complete for these arguments; nothing to do")
@@ -240,6 +246,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             )
         },
         attrs={
+            "format": "ldmg-calvin-play",
             "params": params,
             "outcomes": list(OUTCOMES),
             "skills": list(SKILLS),
@@ -247,7 +254,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         },
     )
     if not cfg.keep_shards:
-        shutil.rmtree(shard_dir)
+        remove_shards(shard_dir)
     return {**stats, "seconds": time.time() - t0}
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from ldmg.benchmarks.cubetouch.data.collect_pymunk import collect_shard, work
 from ldmg.benchmarks.cubetouch.data.protocol import PROTOCOLS, ProtocolConfig, get_protocol
 from ldmg.benchmarks.cubetouch.data.store import FORMAT_VERSION, STEP_KEYS, write_store
 from ldmg.harness.cli import parse_with_config
-from ldmg.harness.shards import load_shard, shard_path
+from ldmg.harness.shards import check_store_target, load_shard, remove_shards, shard_path
 
 __all__ = [
     "FORMAT_VERSION",
@@ -45,6 +44,7 @@ __all__ = [
 ]
 
 BACKENDS = ("pymunk", "vector")
+MAX_EPISODES = 10_000_000  # 100x the shipped data set (about 35 GB in memory at assembly)
 
 
 def shard_sizes(episodes: int, shard_size: int) -> list[int]:
@@ -162,7 +162,8 @@ def collect(
     sizes = shard_sizes(int(episodes), int(shard_size))
     proto = get_protocol(protocol)
     params = _params(int(seed), int(episodes), int(shard_size), proto)
-    if out.exists():
+    check_store_target(out, overwrite)  # not a file, not a directory this tool did not make
+    if out.exists() and any(out.iterdir()):
         if not overwrite and _store_matches(out, params):
             print(f"{out} is already complete for these arguments; nothing to do")
             import zarr
@@ -220,7 +221,7 @@ def collect(
         out, shard_dir, sizes, params, {"collect_seconds_last_run": round(t_collect, 1)}
     )
     if not keep_shards:
-        shutil.rmtree(shard_dir)
+        remove_shards(shard_dir)
     if paths_png == "auto":
         name = out.name[: -len(".zarr")] if out.name.endswith(".zarr") else out.name
         paths_png = out.with_name(name + ".paths.png")
@@ -265,6 +266,16 @@ class CollectCommand:
     """picture of some demonstrations ('auto': next to the store; '' for none)"""
     config: Path | None = None
     """a JSON file of these options (flags given as well override it)"""
+
+    def __post_init__(self) -> None:
+        bounds = {"episodes": MAX_EPISODES, "workers": 256, "shard_size": 100_000}
+        for name, hi in bounds.items():
+            v = getattr(self, name)
+            lo = 4 if name != "workers" else 1
+            if isinstance(v, int) and not lo <= v <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {v}")
+            if isinstance(v, int) and name != "workers" and v % 4:
+                raise ValueError(f"{name} must be a multiple of 4, got {v}")
 
 
 PROG = "ldmg cubes collect"

@@ -54,10 +54,9 @@ def write_store(
     ``meta/layout_id`` as int64, plus ``extra_meta`` arrays under ``meta/`` and ``attrs``.
     Chunked and compressed (Blosc zstd, byte shuffle). Written to ``PATH.tmp`` and renamed,
     so ``path`` is either absent, the old store, or complete."""
-    import shutil
-
-    import zarr
     from zarr.codecs import BloscCodec
+
+    from ldmg.harness.shards import commit_store, open_store_tmp
 
     path = os.fspath(path)
     episode_ends = np.asarray(episode_ends, np.int64)
@@ -68,11 +67,8 @@ def write_store(
             raise ValueError(
                 f"data[{k!r}]: expected shape {(n_steps, *STEP_SHAPES[k])}, got {data[k].shape}"
             )
-    tmp = path.rstrip("/") + ".tmp"
-    if os.path.exists(tmp):
-        shutil.rmtree(tmp)
+    tmp, root = open_store_tmp(path, {"format": "ldmg-cubes", "version": FORMAT_VERSION})
     comp = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
-    root = zarr.open_group(tmp, mode="w", zarr_format=3)
     g_data = root.create_group("data")
     for k in STEP_KEYS:
         v = np.asarray(data[k], np.float32)
@@ -102,9 +98,7 @@ def write_store(
             **(attrs or {}),
         }
     )
-    if os.path.exists(path):
-        shutil.rmtree(path)
-    os.replace(tmp, path)
+    commit_store(tmp, path)
 
 
 class CubeDataset:
