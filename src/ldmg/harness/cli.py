@@ -191,8 +191,8 @@ def check_empty_paths(cls: Any, argv: list[str]) -> None:
 
 
 def check_finite(obj: Any, seen: int = 0) -> None:
-    """No float option of a parsed config (nested ones included) is nan or infinite: a
-    one-line :class:`CliError` naming its flag."""
+    """No float option of a parsed config (nested ones included) is nan or infinite and no
+    seed (``seed``, ``*_seed``) is negative: a one-line :class:`CliError` naming its flag."""
     import dataclasses
     import math
 
@@ -200,6 +200,10 @@ def check_finite(obj: Any, seen: int = 0) -> None:
         return
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
+        seed = f.name == "seed" or f.name.endswith("_seed")
+        if seed and isinstance(v, int) and not isinstance(v, bool) and not 0 <= v < 2**63:
+            flag = "--" + f.name.replace("_", "-")
+            raise CliError(f"{flag}: expected an integer in [0, 2**63), got {v}")
         vals = v if isinstance(v, tuple) else (v,)
         for x in vals:
             if isinstance(x, float) and not math.isfinite(x):
@@ -272,18 +276,21 @@ def check_output_path(path: Any, flag: str = "--out", kind: str | None = None) -
 
 def check_outputs(config: Any) -> None:
     """:func:`check_output_path` for every output field (:data:`OUTPUT_FIELDS`) of a parsed
-    command config, nested configs included; run before any work."""
+    command config, nested configs included; run before any work. A config class says what
+    its outputs are with a class attribute ``OUTPUTS = {"out": "dir"}`` (field -> "file" or
+    "dir"; other output fields are known by their suffix, :func:`output_kind`)."""
     import dataclasses
     from pathlib import PurePath
 
     if not dataclasses.is_dataclass(config) or isinstance(config, type):
         return
+    kinds = getattr(type(config), "OUTPUTS", {})
     for f in dataclasses.fields(config):
         v = getattr(config, f.name)
-        if f.name in OUTPUT_FIELDS and isinstance(v, PurePath | str) and v is not None:
+        if (f.name in OUTPUT_FIELDS or f.name in kinds) and isinstance(v, PurePath | str):
             if isinstance(v, str) and (not v or v == "auto"):
                 continue  # a str option's "" / "auto" (none, or next to another output)
-            check_output_path(v, "--" + f.name.replace("_", "-"))
+            check_output_path(v, "--" + f.name.replace("_", "-"), kinds.get(f.name))
         elif dataclasses.is_dataclass(v):
             check_outputs(v)
 
@@ -450,6 +457,10 @@ def read_config_arg(argv: list[str]) -> tuple[dict, Any]:
         raise CliError(f"--config: no such file {known.config}") from None
     except json.JSONDecodeError as err:
         raise CliError(f"--config {known.config}: not JSON ({err})") from None
+    except RecursionError:
+        raise CliError(f"--config {known.config}: JSON nested too deeply") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CliError(f"--config {known.config}: cannot read it ({err})") from None
     if not isinstance(data, dict):
         raise CliError(f"--config {known.config}: expected a JSON object")
     return data, known.config

@@ -64,6 +64,28 @@ def _is_loopback(address: str | None) -> bool:
         return False
 
 
+def _valid_address(address: str) -> bool:
+    host, sep, port = address.rpartition(":")
+    return bool(sep and host.strip("[]") and port.isdigit() and 1 <= int(port) <= 65535)
+
+
+def _reachable(address: str, timeout_s: float) -> bool:
+    """Whether something accepts a TCP connection at ``address`` ("HOST:PORT") within
+    ``timeout_s`` (Ray's own join waits without end when nothing listens)."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+# Seconds to wait for a Ray cluster at --address to answer before giving up.
+CONNECT_TIMEOUT_S = 10.0
+
+
 def _import_ray(loopback: bool) -> Any:
     """Import Ray; for a loopback cluster, first set the variables that keep it on loopback
     and without usage reports (no network)."""
@@ -108,6 +130,11 @@ class RayExecutor:
         self.workers = workers
         self.threads_per_worker = threads_per_worker
         loopback = _is_loopback(address)
+        if address is not None and not _reachable(address, CONNECT_TIMEOUT_S):
+            raise ConnectionError(
+                f"--address {address}: no Ray cluster answered within {CONNECT_TIMEOUT_S:.0f} s "
+                "(start one with `ray start --head --port PORT`, or leave out --address)"
+            )
         self._ray = _import_ray(loopback)
         if address is None:
             self._ray.init(
@@ -182,6 +209,12 @@ class ExecutorOptions:
             raise ValueError(f"executor must be local or ray, got {self.executor!r}")
         if isinstance(self.workers, int) and not 1 <= self.workers <= 4096:
             raise ValueError(f"workers must be in [1, 4096], got {self.workers}")
+        if self.address is not None and self.executor != "ray":
+            raise ValueError("address: only with --executor ray (it names a Ray cluster)")
+        if self.address is not None and not _valid_address(self.address):
+            raise ValueError(
+                f"address must be HOST:PORT with a port in [1, 65535], got {self.address!r}"
+            )
 
     @contextmanager
     def open(self, threads_per_worker: int = 1) -> Iterator[Executor]:

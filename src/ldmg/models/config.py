@@ -46,20 +46,72 @@ def to_dict(cfg: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+def _type_error(name: str, tp: Any, value: Any) -> str | None:
+    """Why ``value`` (from JSON) is not of the field type ``tp`` (None: it is, or ``tp`` is
+    not one of the plain kinds checked here)."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errs = [_type_error(name, a, value) for a in args if a is not type(None)]
+        return None if any(e is None for e in errs) else errs[0]
+    if origin is typing.Literal:
+        return None if value in args else f"{name} must be one of {args}, got {value!r}"
+    if tp is bool:
+        return None if isinstance(value, bool) else f"{name} must be true or false, got {value!r}"
+    if tp is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        return None if ok else f"{name} must be an integer, got {value!r}"
+    if tp is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return None if ok else f"{name} must be a number, got {value!r}"
+    if tp is str:
+        return None if isinstance(value, str) else f"{name} must be a string, got {value!r}"
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            return f"{name} must be a list, got {value!r}"
+        inner = args[0] if args else Any
+        for i, v in enumerate(value):
+            err = _type_error(f"{name}[{i}]", inner, v)
+            if err:
+                return err
+    return None
+
+
 def from_dict(cls: type[T], data: dict) -> T:
-    """Rebuild a config dataclass from ``to_dict`` output; unknown keys raise ValueError."""
+    """Rebuild a config dataclass from ``to_dict`` output; unknown keys and values of the
+    wrong JSON type (``"abc"`` for an integer, ``5`` for a path) raise ValueError naming the
+    field."""
+    import typing
+
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected a JSON object, got {data!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # an annotation this module cannot resolve: no type checks
+        hints = {}
     kwargs = {}
     for key, value in data.items():
         if key == "schedule" and isinstance(value, dict):
             value = NoiseScheduleConfig(**value)
-        elif isinstance(value, list):
+        elif key in hints:
+            err = _type_error(key, hints[key], value)
+            if err:
+                raise ValueError(err)
+        if isinstance(value, list):
             value = tuple(value)
         kwargs[key] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{cls.__name__}: {e}") from None
 
 
 def check_noisy_chunk_head(cfg: Any) -> None:

@@ -3,7 +3,9 @@
 unpickles anything.
 
 ``load_policy`` / ``load_classifier`` return eval-mode models with frozen parameters and a
-``checkpoint`` attribute: dict(path=..., sha256=<of model.safetensors>, extra=...).
+``checkpoint`` attribute: dict(path=..., sha256=<of model.safetensors>, extra=...), where
+``path`` is portable (:func:`checkpoint_name`: the package path of a shipped checkpoint,
+never an absolute machine path) and the sha256 is what identifies the weights.
 """
 
 from __future__ import annotations
@@ -127,28 +129,76 @@ def read_config(directory: str | Path) -> dict:
         raise FileNotFoundError(f"no {CONFIG} in checkpoint directory {directory}")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ValueError(f"checkpoint config unreadable: {path} ({e})") from None
+
+
+def checkpoint_name(directory: str | Path) -> str:
+    """How results files name a checkpoint directory without a machine path: a shipped one
+    by its package path (``ldmg/assets/checkpoints/policy``), a relative path as given
+    (without ``..``), any other by its directory name (its sha256 identifies it)."""
+    directory = Path(directory)
+    package = Path(__file__).resolve().parent.parent
+    try:
+        return "ldmg/" + directory.resolve().relative_to(package).as_posix()
+    except (ValueError, OSError):
+        pass
+    if not directory.is_absolute() and ".." not in directory.parts:
+        return directory.as_posix()
+    return directory.resolve().name
+
+
+def check_state_dict(model: nn.Module, tensors: dict, where: str) -> None:
+    """Raise a one-line ValueError naming the first tensor of ``tensors`` (a checkpoint's
+    weights) that the model built from its config lacks, has in another shape, or misses."""
+    expected = model.state_dict()
+    for name, t in tensors.items():
+        if name not in expected:
+            raise ValueError(f"{where}: weights hold tensor {name!r} that its config's model lacks")
+        if tuple(t.shape) != tuple(expected[name].shape):
+            raise ValueError(
+                f"{where}: tensor {name!r} has shape {tuple(t.shape)} in the weights, "
+                f"{tuple(expected[name].shape)} in the model its config describes"
+            )
+    missing = [k for k in expected if k not in tensors]
+    if missing:
+        raise ValueError(f"{where}: weights lack tensor {missing[0]!r} that its config needs")
 
 
 def load_checkpoint(directory: str | Path, kind: str) -> nn.Module:
     """Load a checkpoint directory of a registered ``kind`` (config, weights checked against
-    their recorded sha256, eval mode, no grad); ``model.checkpoint`` says what was loaded."""
+    their recorded sha256 and against the model the config describes, eval mode, no grad);
+    ``model.checkpoint`` says what was loaded. A config or weights file that does not fit is
+    a one-line ValueError naming the file (and the tensor)."""
     directory = Path(directory)
     meta = read_config(directory)
+    path = directory / CONFIG
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     if meta.get("kind") != kind:
         raise ValueError(f"{directory} holds a {meta.get('kind')!r} checkpoint, not a {kind!r}")
     if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"unsupported checkpoint format_version {meta.get('format_version')}")
+        raise ValueError(
+            f"{path}: unsupported checkpoint format_version {meta.get('format_version')!r}"
+        )
     cfg_cls, model_cls = _KINDS[kind]
-    model = model_cls(from_dict(cfg_cls, meta["config"]))
+    if not isinstance(meta.get("config"), dict):
+        raise ValueError(f"{path}: 'config' must be a JSON object, got {meta.get('config')!r}")
+    try:
+        model = model_cls(from_dict(cfg_cls, meta["config"]))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: bad {kind} config ({' '.join(str(e).split())})") from None
     weights = directory / WEIGHTS
-    model.load_state_dict(load_weights(directory, meta.get("weights_sha256")), strict=True)
+    sha = meta.get("weights_sha256")
+    tensors = load_weights(directory, sha if isinstance(sha, str) else None)
+    check_state_dict(model, tensors, str(weights))
+    model.load_state_dict(tensors, strict=True)
     model.eval().requires_grad_(False)
+    extra = meta.get("extra", {})
     model.checkpoint = {
-        "path": str(directory),
+        "path": checkpoint_name(directory),
         "sha256": file_sha256(weights),
-        "extra": meta.get("extra", {}),
+        "extra": extra if isinstance(extra, dict) else {},
     }
     return model
 

@@ -79,6 +79,7 @@ class PolicyConfig:
         check_int("n_action_steps", self.n_action_steps, 1, self.horizon)
         check_int("chunk_start", self.chunk_start, -(self.horizon - 1), 0)
         check_int("action_start", self.action_start, 0, self.horizon - self.n_action_steps)
+        check_int("n_groups", self.n_groups, 1, 64)  # before the widths are divided by it
         if not isinstance(self.down_dims, tuple) or not 1 <= len(self.down_dims) <= 5:
             raise ValueError(f"down_dims must be a tuple of 1 to 5 widths, got {self.down_dims!r}")
         for i, d in enumerate(self.down_dims):

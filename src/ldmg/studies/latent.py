@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -294,6 +294,7 @@ class StudyCommand:
     runs: int = 200
     """episodes per cell"""
     seed: int = 0
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/latent")
     part: Literal["main", "sigma", "all"] = "all"
     modes: str = ",".join(MODES)

@@ -198,8 +198,15 @@ class Trainer:
         src = final if (final / "train_state.json").exists() else old
         if not (src / "train_state.json").exists():
             return False
-        meta = json.loads((src / "train_state.json").read_text())
-        tensors = load_file(str(src / "train_state.safetensors"))
+        state_file = src / "train_state.safetensors"
+        try:
+            meta = json.loads((src / "train_state.json").read_text())
+            tensors = load_file(str(state_file))
+        except Exception as e:  # safetensors raises its own error types
+            raise ValueError(
+                f"cannot resume: {state_file} (or its train_state.json) is damaged "
+                f"({' '.join(str(e).split())[:120]}); move {src} away to start over"
+            ) from None
 
         def sub(prefix: str) -> dict[str, Tensor]:
             n = len(prefix)

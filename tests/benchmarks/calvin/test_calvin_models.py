@@ -220,14 +220,50 @@ def test_cli_bad_input_is_one_line(capsys, argv, expect):
     assert len(err) == 1 and "error:" in err[0] and expect in err[0], err
 
 
-def test_a_cell_made_in_another_checkout_with_the_shipped_models_is_finished():
-    from ldmg.benchmarks.calvin.evaluation import evaluate as cli_eval
-    from ldmg.harness.cells import Cell
+def test_a_cell_is_named_by_its_models_sha256_not_their_paths(tiny, tmp_path):
+    """The same models copied elsewhere (another checkout) make the same cell; other models
+    make another one; the identity records no machine path."""
+    import shutil
 
-    spec = {"key": "none_seed0", "method": "none", "runs": 50, "seed": 0, "settings": {}}
-    here = {k: f"/here/src/ldmg/assets/checkpoints/calvin/{k}" for k in ("policy", "dynamics")}
-    there = {k: f"/elsewhere/wt/src/ldmg/assets/checkpoints/calvin/{k}" for k in here}
-    cell = Cell("none_seed0", {**spec, **here, "out": "a", "threads": 1})
-    assert cli_eval._same({"spec": {**spec, **there, "out": "b", "threads": 2}}, cell)
-    own = {"policy": "/runs/mine/policy", "dynamics": here["dynamics"]}
-    assert not cli_eval._same({"spec": {**spec, **own}}, cell)
+    from ldmg.benchmarks.calvin.evaluation import evaluate as cli_eval
+    from ldmg.benchmarks.calvin.evaluation.rollout import build_guidance_sets
+
+    sets = tmp_path / "sets.json"
+    sets.write_text(json.dumps(build_guidance_sets(n=1, seed=3)))
+    here = {k: tiny["root"] / k / "model" for k in ("policy", "dynamics")}
+    there = {}
+    for k, v in here.items():
+        there[k] = tmp_path / "elsewhere" / k
+        shutil.copytree(v, there[k])
+    a = cli_eval.cells_of(cli_eval.EvalConfig(out=tmp_path / "a", sets=sets, **here))
+    b = cli_eval.cells_of(cli_eval.EvalConfig(out=tmp_path / "b", sets=sets, threads=2, **there))
+    assert [c.spec.identity() for c in a] == [c.spec.identity() for c in b]
+    assert str(tmp_path) not in json.dumps([c.spec.identity() for c in a])
+    other = {**here, "dynamics": here["policy"]}  # another file, another sha256
+    c = cli_eval.cells_of(cli_eval.EvalConfig(out=tmp_path / "a", sets=sets, **other))
+    assert c[0].spec.identity() != a[0].spec.identity()
+
+
+def test_a_cell_does_not_depend_on_the_cells_run_before_it(tiny, tmp_path):
+    """Fresh pybullet clients per cell: a cell run again after other cells in the same
+    process gives the same rollouts, path for path."""
+    from ldmg.benchmarks.calvin.evaluation.rollout import (
+        build_guidance_sets,
+        load_guidance_sets,
+        run_cell,
+    )
+    from ldmg.models.io import load_checkpoint
+
+    sets = tmp_path / "sets.json"
+    sets.write_text(json.dumps(build_guidance_sets(n=1, seed=3)))
+    policy = load_checkpoint(tiny["root"] / "policy" / "model", "policy")
+    from ldmg.benchmarks.calvin.training.recipes import DYNAMICS_KIND
+
+    dynamics = load_checkpoint(tiny["root"] / "dynamics" / "model", DYNAMICS_KIND)
+    s = load_guidance_sets(sets)
+    kw = {"horizon": 16, "repeats": 1}
+    first, p1 = run_cell(policy, dynamics, s, "ldmg", 2, 1, **kw)
+    run_cell(policy, dynamics, s, "none", 3, 0, **kw)
+    again, p2 = run_cell(policy, dynamics, s, "ldmg", 2, 1, **kw)
+    assert first.to_dict()["counts"] == again.to_dict()["counts"]
+    assert all(np.array_equal(a, b) for a, b in zip(p1, p2, strict=True))

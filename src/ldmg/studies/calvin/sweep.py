@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from ldmg.harness.cli import legacy_argv, parse_typed
 from ldmg.harness.results import method_label
@@ -27,6 +28,7 @@ RULES = ("positive", "additive", "perp_neg", "ldmg", "ldmg_inflow")
 class SweepConfig:
     """The scale sweep and the alpha diagnostic (see the module doc)."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/calvin_sweep")
     """the sweep's directory"""
     baseline: Path = Path("results/calvin")

@@ -33,7 +33,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -407,6 +407,7 @@ class AnglesCommand:
     denoiser call along real rollouts, per noise level k. Writes OUT/cells/,
     OUT/angles.json and two figures. --config FILE.json supplies any option."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/angles")
     """output directory"""
     layouts: str = "cube_blockade,diagonal"

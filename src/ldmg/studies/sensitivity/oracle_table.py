@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import tyro
 
@@ -56,6 +56,7 @@ class OracleTableCommand:
     OUT/cells/, OUT/results.json and OUT/table.md. --config FILE.json supplies any option;
     flags given as well override it."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/oracle_table")
     """output directory"""
     layouts: str = DEFAULT_LAYOUTS

@@ -35,7 +35,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import tyro
 
@@ -102,6 +102,7 @@ class ScaleCommand:
     the test layouts beside s = 1. Writes OUT/cells/, OUT/results.json and OUT/table.md.
     --config FILE.json supplies any option; flags given as well override it."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/scale")
     """output directory"""
     scorers: str = "classifier,image,oracle"

@@ -30,7 +30,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import tyro
 
@@ -67,6 +67,7 @@ class SweepCommand:
     scaled by log-normal noise. Writes OUT/cells/, OUT/results.json, OUT/table.md and the
     two figures. --config FILE.json supplies any option; flags given as well override it."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results/sensitivity")
     """output directory"""
     layouts: str = "cube_blockade,diagonal"

@@ -21,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -50,6 +50,7 @@ class CollectConfig:
 
     episodes: int = 1000
     """demonstrations to keep"""
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("data/calvin_play.zarr")
     """the zarr store to write"""
     workers: int = 2

@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -42,6 +42,7 @@ class FramesConfig:
 
     data: Path = Path("data/calvin_play.zarr")
     """the play data store (``ldmg calvin collect``)"""
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("data/calvin_frames64")
     """the frames directory (parts, manifest.json)"""
     size: int = 64

@@ -6,6 +6,8 @@ the same demos' last frames are rendered and encoded by that image phi
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import json
 import time
 from dataclasses import dataclass
@@ -20,6 +22,7 @@ __all__ = ["SetsConfig", "main", "parse"]
 class SetsConfig:
     """Build the CALVIN guidance sets from scripted demonstrations (deterministic per seed)."""
 
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "file"}  # checked before any work
     out: Path = Path("runs/calvin/guidance_sets.json")
     """the JSON file to write"""
     n: int = 10

@@ -21,7 +21,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -71,6 +71,7 @@ class EvalConfig:
     """rollouts per (method, seed) cell"""
     seeds: tuple[int, ...] = (0, 1, 2)
     """seeds, comma-separated (one cell per method and seed)"""
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("runs/calvin/eval")
     """the study directory (cells/, paths/, results.json, table.md, fig3.png)"""
     scale: float = 1.0
@@ -187,8 +188,67 @@ class ReproduceConfig:
     """print a line per finished cell"""
 
 
+# The version of what a CALVIN cell computes from its identity (bump it when a code change
+# moves a cell's counts, so that older cell files are rerun, not reused). 2: every cell
+# runs on fresh pybullet clients (independent of the cells the process ran before).
+CELL_PROTOCOL = "calvin-cell/2"
+
+
+@dataclass(frozen=True)
+class CalvinCell:
+    """One CALVIN cell as a typed spec: ``spec`` (what the worker needs, paths included) and
+    ``ident`` (what decides the outcome: the models' and the sets' sha256, the method, runs,
+    seed, settings, :data:`CELL_PROTOCOL`; no machine path)."""
+
+    spec: dict[str, Any]
+    ident: dict[str, Any]
+
+    def identity(self) -> dict[str, Any]:
+        return self.ident
+
+    def run(self) -> dict[str, Any]:
+        from ldmg.benchmarks.calvin.evaluation.rollout import run_cell_spec
+
+        d = run_cell_spec(self.spec)
+        d.pop("spec", None)  # its paths are this machine's; the identity names the models
+        return d
+
+
+def _check_models(paths: dict[str, str]) -> None:
+    """Load the models and the guidance sets once (a worker in this process reuses them),
+    so that a damaged or mismatched file is a one-line error before anything is written."""
+    from ldmg.benchmarks.calvin.evaluation.rollout import (
+        DYNAMICS_KIND,
+        _load_once,
+        load_guidance_sets,
+    )
+
+    _load_once(paths["policy"], "policy")
+    _load_once(paths["dynamics"], DYNAMICS_KIND)
+    dim = None
+    if "encoder" in paths:
+        from ldmg.benchmarks.calvin.models.image_phi import ENCODER_KIND
+
+        dim = _load_once(paths["encoder"], ENCODER_KIND).latent_dim
+    load_guidance_sets(paths["sets"], *(() if dim is None else (dim,)))
+
+
+def _portable(path: str) -> str:
+    from ldmg.models.io import checkpoint_name
+
+    return checkpoint_name(path)
+
+
+def _sha256(path: str) -> str:
+    from ldmg.models.io import WEIGHTS, file_sha256
+
+    p = Path(path)
+    return file_sha256(p / WEIGHTS if p.is_dir() else p)
+
+
 def cells_of(cfg: EvalConfig) -> list[Cell]:
     paths = cfg.paths()
+    shas = {k: _sha256(v) for k, v in paths.items()}
     cells = []
     for seed in cfg.seeds:
         for m in cfg.methods:
@@ -203,31 +263,16 @@ def cells_of(cfg: EvalConfig) -> list[Cell]:
                 "out": str(cfg.out),
                 **paths,
             }
-            cells.append(Cell(key, spec))
+            ident = {
+                "protocol": CELL_PROTOCOL,
+                "method": m,
+                "runs": cfg.runs,
+                "seed": seed,
+                "settings": cfg.settings(),
+                "sha256": shas,
+            }
+            cells.append(Cell(key, CalvinCell(spec, ident)))
     return cells
-
-
-_SHIPPED = "/src/ldmg/assets/checkpoints/"
-
-
-def _model_id(path: str) -> str:
-    """A model path as a cell's identity: the shipped checkpoints by their place in the
-    package (the same files in any checkout; their sha256 is checked on load), others as
-    given."""
-    _, sep, tail = str(path).replace("\\", "/").rpartition(_SHIPPED)
-    return f"<shipped>/{tail}" if sep else str(path)
-
-
-def _same(existing: dict, cell: Cell) -> bool:
-    spec = dict(existing.get("spec", {}))
-    want = dict(cell.spec)
-    for d in (spec, want):  # where it ran and with how many threads do not change the cell
-        d.pop("out", None)
-        d.pop("threads", None)
-        for k in ("policy", "dynamics", "sets", "encoder"):
-            if k in d:
-                d[k] = _model_id(d[k])
-    return spec == want
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -392,10 +437,9 @@ def plot_fig3(out: Path, cells: list[dict], methods: tuple[str, ...], seed: int)
 
 def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     """Run (or resume) every cell of ``cfg``; write results.json, table.md and fig3.png."""
-    from ldmg.benchmarks.calvin.evaluation.rollout import run_cell_spec
-
     out = Path(cfg.out)
     cells = cells_of(cfg)  # checks the checkpoints before anything is written
+    _check_models(cfg.paths())
     out.mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
     load0 = os.getloadavg()
@@ -405,9 +449,7 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
             counts = ", ".join(f"{k} {v}" for k, v in result["counts"].items() if v)
             print(f"{cell.key}: {counts} ({result['wall_s']:.0f} s)", flush=True)
 
-    done, complete = run_cells(
-        cells, run_cell_spec, out, shard=parse_shard(cfg.shard), same=_same, on_done=on_done
-    )
+    done, complete = run_cells(cells, None, out, shard=parse_shard(cfg.shard), on_done=on_done)
     summary = {
         "wall_s_this_call": round(time.perf_counter() - t0, 1),
         "cpu_s_this_call": round(time.process_time() - c0, 1),
@@ -420,8 +462,12 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
         "layout": "fixed_start",
         "target": "move door (move_slider_left / move_slider_right)",
         "avoid": ["turn_on_lightbulb", "turn_on_led"],
-        **{k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out",)},
-        **cfg.paths(),
+        **{
+            k: v
+            for k, v in dataclasses.asdict(cfg).items()
+            if k not in ("out", "policy", "dynamics", "sets", "encoder")
+        },
+        "models": {k: {"path": _portable(v), "sha256": _sha256(v)} for k, v in cfg.paths().items()},
         "environment": environment_info(),
         "timing": summary,
     }

@@ -147,6 +147,13 @@ class CalvinBatchEnv:
 _POOLS: dict[tuple[str, str | None], list[Any]] = {}
 
 
+def fresh_envs(n: int, source: str = "primitives", data_dir: str | None = None) -> list[Any]:
+    """``n`` new envs (each its own pybullet client) for one cell; the caller closes them."""
+    from ldmg.benchmarks.calvin.sim.env import CalvinTableEnv
+
+    return [CalvinTableEnv(source=source, data_dir=data_dir) for _ in range(n)]
+
+
 def env_pool(n: int, source: str = "primitives", data_dir: str | None = None) -> list[Any]:
     """``n`` envs of this process's pool for a geometry source (created once, reused across
     cells)."""
@@ -239,7 +246,13 @@ def read_guidance_sets(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no guidance sets at {path} (see `ldmg calvin sets`)")
-    return json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, RecursionError) as e:
+        raise ValueError(f"{path}: not a readable guidance-sets JSON file ({e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("phi"), dict):
+        raise ValueError(f"{path}: expected a guidance-sets JSON object with a 'phi' object")
+    return data
 
 
 def load_guidance_sets(path: str | Path, dim: int = PHI_DIM) -> dict[str, torch.Tensor]:
@@ -248,7 +261,12 @@ def load_guidance_sets(path: str | Path, dim: int = PHI_DIM) -> dict[str, torch.
     data = read_guidance_sets(path)
     out = {}
     for name in SET_NAMES:
-        t = torch.tensor(data["phi"][name], dtype=torch.float32)
+        if name not in data["phi"]:
+            raise ValueError(f"{path}: no guidance set {name!r} (it has {sorted(data['phi'])})")
+        try:
+            t = torch.tensor(data["phi"][name], dtype=torch.float32)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{path}: set {name!r} is not a list of number lists") from None
         if t.ndim != 2 or t.shape[1] != dim or not len(t):
             raise ValueError(f"{path}: set {name!r} must be (n > 0, {dim}), got {tuple(t.shape)}")
         out[name] = t
@@ -353,8 +371,30 @@ def run_cell(
         raise ValueError(f"phi must be 'state' or 'image', got {phi!r}")
     scorer = make_scorer(dynamics, sets, alpha, encoder=image_phi) if guidance.guided else None
     n_exec = n_action_steps or policy.config.n_action_steps
-    envs = env_pool(runs, source, data_dir)
-    ep = run_episodes(
+    # Fresh pybullet clients for every cell: a reused client keeps engine state (contact
+    # caches, solver warm starts) that made a cell's rollouts depend on the cells before it.
+    envs = fresh_envs(runs, source, data_dir)
+    try:
+        ep = _run(envs, policy, guidance, runs, seed, horizon, n_exec, scorer, progress, method)
+    finally:
+        for env in envs:
+            env.close()
+    return _cell_of(ep, method, seed, image_phi)
+
+
+def _run(
+    envs: list[Any],
+    policy: Any,
+    guidance: GuidanceConfig,
+    runs: int,
+    seed: int,
+    horizon: int,
+    n_exec: int,
+    scorer: Any,
+    progress: bool,
+    method: str,
+) -> Any:
+    return run_episodes(
         lambda n: CalvinBatchEnv(envs[:n], horizon),
         policy,
         GuidedDDIMSampler(policy.config.schedule, guidance),
@@ -368,6 +408,9 @@ def run_cell(
         progress=progress,
         desc=f"calvin/{method}/seed{seed}",
     )
+
+
+def _cell_of(ep: Any, method: str, seed: int, image_phi: Any) -> tuple[CellResult, list]:
     cell = CellResult.from_episodes(
         ep,
         layout=LAYOUT,

@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -245,6 +245,7 @@ class CollectCommand:
 
     episodes: int = 100_000
     """demonstrations (multiple of 4)"""
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("data/cubes.zarr")
     """the zarr store to write"""
     workers: int = 2

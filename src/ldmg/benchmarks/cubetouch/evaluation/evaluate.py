@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 import torch
 import tyro
 
 from ldmg.benchmarks.cubetouch.data.protocol import get_protocol
+from ldmg.benchmarks.cubetouch.evaluation.cell import CubeCell
 from ldmg.benchmarks.cubetouch.evaluation.models import load_models
 from ldmg.benchmarks.cubetouch.evaluation.rollout import (
     METHODS,
@@ -22,12 +23,11 @@ from ldmg.benchmarks.cubetouch.evaluation.rollout import (
     EvalSettings,
     check_sampler,
     run_cell,
-    run_cell_spec,
 )
 from ldmg.benchmarks.cubetouch.scorers.latent.options import ScorerOptions, build_scorer_factory
 from ldmg.benchmarks.cubetouch.scorers.oracle import OracleConfig, OracleScorerFactory
 from ldmg.benchmarks.cubetouch.sim.layouts import Layout, get_layout
-from ldmg.harness.cells import Cell, run_cells
+from ldmg.harness.cells import Cell, content_sha256, load_arrays, run_cells
 from ldmg.harness.cli import (
     CliError,
     from_dict,
@@ -81,6 +81,7 @@ class EvalCommand:
 
     layout: Annotated[tuple[str, ...], tyro.conf.UseAppendAction]
     """a built-in layout or a layout JSON file; repeat for several"""
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path
     """output directory"""
     methods: str = "none,additive,perp_neg,ldmg"
@@ -117,6 +118,9 @@ class EvalCommand:
             bad = [m for m in methods if m not in METHODS]
             if bad or not methods:
                 raise ValueError(f"methods: unknown {bad}; choose from {', '.join(METHODS)}")
+            twice = sorted({m for m in methods if methods.count(m) > 1})
+            if twice:
+                raise ValueError(f"methods: {', '.join(twice)} given twice; list each once")
         if isinstance(self.runs, int) and self.runs < 1:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
         if isinstance(self.threads, int) and self.threads < 0:
@@ -165,8 +169,8 @@ def run_eval(
     diagnostics: bool = False,
     scorer_factory: Any = None,
 ) -> tuple[list[dict], dict[str, np.ndarray]]:
-    """Run every (layout, method) cell. Returns the cell dicts and flattened diagnostics
-    keyed "layout/method/column"."""
+    """Run every (layout, method) cell in this process, keeping nothing on disk. Returns
+    the cell dicts and flattened diagnostics keyed "layout/method/column"."""
     cells, diag = [], {}
     for lay in layouts:
         for m in methods:
@@ -184,22 +188,33 @@ def run_eval(
             )
             d = res.to_dict()
             cells.append(d)
-            rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
-            print(f"{res.layout:>16s} {m:>12s}: {rates}  ({res.wall_s:.1f} s)", flush=True)
+            _show(d)
             if res.diagnostics:
                 for k, v in res.diagnostics.items():
                     diag[f"{res.layout}/{m}/{k}"] = v
     return cells, diag
 
 
+def _show(d: dict) -> None:
+    rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
+    print(f"{d['layout']:>16s} {d['method']:>12s}: {rates}  ({d['wall_s']:.1f} s)", flush=True)
+
+
 def _policy_spec(policy: Path | None) -> str | None:
     """A cell spec's "policy": the checkpoint directory made absolute (``lerobot:DIR``'s DIR
-    for a LeRobot checkpoint), None for the shipped one."""
+    for a LeRobot checkpoint), None for the shipped one. Loaded by a worker; never written
+    to a results file (the cell's identity holds its sha256)."""
     if policy is None:
         return None
     if is_lerobot_spec(policy):
         return resolved_spec(policy)
     return str(policy.resolve())
+
+
+def _sha(checkpoint: Any) -> str:
+    if isinstance(checkpoint, dict) and isinstance(checkpoint.get("sha256"), str):
+        return checkpoint["sha256"]
+    return content_sha256(checkpoint)
 
 
 def _check_lerobot(cmd: EvalCommand, methods: list[str]) -> None:
@@ -215,51 +230,60 @@ def _check_lerobot(cmd: EvalCommand, methods: list[str]) -> None:
         raise CliError("--policy lerobot:DIR: --diagnostics are not recorded")
 
 
-def _run_on_ray(cmd: EvalCommand, methods: list[str], names: list[str]) -> list[dict]:
-    """Every (layout, method) cell as a Ray task (:func:`run_cell_spec`); finished cells are
-    kept in OUT/cells/, so a killed run resumes. Same results as the local executor."""
-    if cmd.scorer.scorer != "classifier" or cmd.diagnostics:
-        raise CliError("--executor ray: runs the classifier scorer without --diagnostics only")
-    settings = cmd.settings.to_dict()
-    cells = [
+def eval_cells(
+    cmd: EvalCommand, layouts: list[Layout], ckpts: dict, scorer_info: dict | None
+) -> list[Cell]:
+    """The (layout, method) cells of an evaluation, as typed specs (:class:`CubeCell`)."""
+    shas = (("policy", _sha(ckpts.get("policy"))), ("classifier", _sha(ckpts.get("classifier"))))
+    scorer = tuple(sorted((scorer_info or {}).items()))
+    return [
         Cell(
-            f"{name}__{m}",
-            {
-                "layout": str(lay),
-                "method": m,
-                "runs": cmd.runs,
-                "seed": cmd.seed,
-                "settings": settings,
-                "policy": _policy_spec(cmd.policy),
-                "classifier": None if cmd.classifier is None else str(cmd.classifier.resolve()),
-            },
+            f"{lay.name}__{m}",
+            CubeCell(
+                layout=lay,
+                method=m,
+                runs=cmd.runs,
+                seed=cmd.seed,
+                settings=cmd.settings,
+                policy=_policy_spec(cmd.policy),
+                classifier=None if cmd.classifier is None else str(cmd.classifier.resolve()),
+                checkpoints=shas,
+                diagnostics=cmd.diagnostics,
+                scorer=scorer,
+                progress=cmd.progress and cmd.execution.executor == "local",
+            ),
         )
-        for lay, name in zip(cmd.layout, names, strict=True)
-        for m in methods
+        for lay in layouts
+        for m in cmd.method_list
     ]
-    by_key = {c.key: c for c in cells}
 
-    def same(d: dict, c: Cell) -> bool:
-        return d.get("spec") == by_key[c.key].spec
 
-    def show(c: Cell, d: dict) -> None:
-        rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in d["rates"].items())
-        print(f"{d['layout']:>16s} {d['method']:>12s}: {rates}  ({d['wall_s']:.1f} s)", flush=True)
+def _check_layout_names(names: list[str]) -> None:
+    import re
 
-    with cmd.execution.open(max(1, cmd.threads)) as ex:
-        done, _ = run_cells(cells, run_cell_spec, cmd.out, same=same, executor=ex, on_done=show)
-    return done
+    for name in names:
+        if not re.fullmatch(r"[A-Za-z0-9_.=+-]+", name) or name.strip(".") == "":
+            raise CliError(
+                f"--layout: layout name {name!r} must be letters, digits and _.=+- only (it "
+                "names the cell files)"
+            )
+    if len(set(names)) != len(names):
+        raise CliError(f"--layout: two layouts share a name {names}; give each file its own name")
 
 
 def run(cmd: EvalCommand) -> int:
     methods = cmd.method_list
     if cmd.threads:
         torch.set_num_threads(cmd.threads)
+    if not cmd.layout:
+        raise CliError("--layout: give at least one layout (a built-in name or a JSON file)")
     layouts = [get_layout(lay) for lay in cmd.layout]
     names = [lay.name for lay in layouts]
-    if len(set(names)) != len(names):
-        raise CliError(f"--layout: two layouts share a name {names}; give each file its own name")
+    _check_layout_names(names)
     settings = cmd.settings
+    ray = cmd.execution.executor == "ray"
+    if ray and (cmd.scorer.scorer != "classifier" or cmd.diagnostics):
+        raise CliError("--executor ray: runs the classifier scorer without --diagnostics only")
     if is_lerobot_spec(cmd.policy):
         _check_lerobot(cmd, methods)
     policy, classifier, ckpts = load_models(cmd.policy, cmd.classifier)
@@ -270,6 +294,7 @@ def run(cmd: EvalCommand) -> int:
     if cmd.scorer.scorer == "oracle":
         oracle = cmd.oracle.config(cmd.scorer.variant, settings.n_action_steps)
         factory = OracleScorerFactory(policy, oracle)
+    scorer_info = factory.info if factory is not None else {"kind": "classifier"}
     config = {
         "command": "ldmg cubes eval",
         "layouts": [lay.to_dict() for lay in layouts],
@@ -284,30 +309,33 @@ def run(cmd: EvalCommand) -> int:
         "environment": environment_info(),
         "cli": to_jsonable(cmd, skip=("config",)),  # ldmg cubes eval --config reads this back
     }
-    if cmd.execution.executor == "ray":
-        cells, diag = _run_on_ray(cmd, methods, [lay.name for lay in layouts]), {}
-    else:
-        cells, diag = run_eval(
-            layouts,
-            methods,
-            cmd.runs,
-            cmd.seed,
-            settings,
-            policy,
-            classifier,
-            cmd.progress,
-            cmd.diagnostics,
-            scorer_factory=factory,
+    # Every finished cell is kept in OUT/cells/ (as Ray's path does), so an interrupted run
+    # resumes; a cell file with another identity (layout content, checkpoints, settings) is
+    # rerun.
+    cells = eval_cells(cmd, layouts, ckpts, scorer_info)
+
+    def local(spec: CubeCell) -> dict:
+        return spec.run(models=(policy, classifier), scorer_factory=factory)
+
+    with cmd.execution.open(max(1, cmd.threads)) as ex:
+        done, _ = run_cells(
+            cells, None if ray else local, cmd.out, executor=ex, on_done=lambda c, d: _show(d)
         )
-    config["scorer"] = factory.info if factory is not None else {"kind": "classifier"}
+    diag: dict[str, np.ndarray] = {}
+    if cmd.diagnostics:
+        for c in cells:
+            for k, v in load_arrays(cmd.out, c.key).items():
+                if k.startswith("diag/"):
+                    diag[f"{c.spec.layout.name}/{c.spec.method}/{k[5:]}"] = v
+    config["scorer"] = scorer_info
     cmd.out.mkdir(parents=True, exist_ok=True)
-    write_results(cmd.out / "results.json", config, cells)
-    names = [lay.name for lay in layouts]
+    write_results(cmd.out / "results.json", config, done)
+    cells_d = done
     text = (
-        f"{table_caption(names, cells)}\n\n{format_table(cells, names, methods)}\n\n"
-        f"With Wilson 95% intervals:\n\n{format_table(cells, names, methods, True)}\n\n"
-        f"{table_caption(names, cells, touching=True)} (DynaGuide's analysis)\n\n"
-        f"{format_table(cells, names, methods, True, touching=True)}\n"
+        f"{table_caption(names, cells_d)}\n\n{format_table(cells_d, names, methods)}\n\n"
+        f"With Wilson 95% intervals:\n\n{format_table(cells_d, names, methods, True)}\n\n"
+        f"{table_caption(names, cells_d, touching=True)} (DynaGuide's analysis)\n\n"
+        f"{format_table(cells_d, names, methods, True, touching=True)}\n"
     )
     (cmd.out / "table.md").write_text(text)
     if diag:

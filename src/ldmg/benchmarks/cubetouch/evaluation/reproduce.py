@@ -13,21 +13,22 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
 import torch
 import tyro
 
+from ldmg.benchmarks.cubetouch.evaluation.cell import CubeCell, cell_result
 from ldmg.benchmarks.cubetouch.evaluation.models import load_models
 from ldmg.benchmarks.cubetouch.evaluation.rollout import (
     CellResult,
     EvalSettings,
-    run_cell,
     spec_models,
 )
+from ldmg.benchmarks.cubetouch.sim.layouts import get_layout
 from ldmg.guidance import RULES
-from ldmg.harness.cells import Cell, parse_shard, run_cells
+from ldmg.harness.cells import Cell, load_arrays, parse_shard, run_cells
 from ldmg.harness.cli import CliError, parse_with_config, to_jsonable
 from ldmg.harness.executors import ExecutorOptions
 from ldmg.harness.results import (
@@ -81,6 +82,7 @@ class ReproduceCommand:
     runs: int | None = None
     """runs per cell (default 50; 200 with --ablation)"""
     seed: int = 0
+    OUTPUTS: ClassVar[dict[str, str]] = {"out": "dir"}  # checked before any work
     out: Path = Path("results")
     """output directory"""
     policy: Path | None = None
@@ -114,6 +116,9 @@ class ReproduceCommand:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
         if isinstance(self.shard, str):
             parse_shard(self.shard)  # "shard must be I/N with 0 <= I < N, got ..."
+        if self.ablation is False and (self.shard != "0/1" or self.assemble_only is True):
+            flag = "--assemble-only" if self.assemble_only is True else "--shard"
+            raise ValueError(f"{flag}: only with --ablation (the Table I run is not sharded)")
 
 
 PROG = "ldmg cubes reproduce"
@@ -202,29 +207,32 @@ def _settings_line(s: EvalSettings) -> str:
 
 
 def _checkpoint(path: Path | None) -> str | None:
-    """A checkpoint directory as a cell spec names it (absolute: Ray workers have their own
-    working directory); None: the shipped one."""
+    """A checkpoint directory as a cell spec names it for the worker that loads it
+    (absolute: Ray workers have their own working directory); None: the shipped one. Never
+    written to a results file: the cells' identities hold the checkpoints' sha256."""
     return None if path is None else str(Path(path).resolve())
 
 
 def table_cell(spec: dict[str, Any]) -> CellResult:
-    """One Table I cell from its spec (what an executor's worker runs), with the
-    trajectories and diagnostics the figures need. spec: "layout", "method", "runs",
-    "seed", "settings" (EvalSettings' fields), "policy" / "classifier" (None: shipped),
-    "progress"."""
-    policy, classifier = spec_models(spec)
-    return run_cell(
-        policy,
-        classifier,
-        spec["layout"],
-        spec["method"],
-        spec["runs"],
-        spec["seed"],
-        EvalSettings(**spec["settings"]),
+    """One Table I cell from a dict spec, with the trajectories and diagnostics the figures
+    need. spec: "layout", "method", "runs", "seed", "settings" (EvalSettings' fields),
+    "policy" / "classifier" (None: shipped), "progress"."""
+    return CubeCell(
+        layout=get_layout(spec["layout"]),
+        method=spec["method"],
+        runs=spec["runs"],
+        seed=spec["seed"],
+        settings=EvalSettings(**spec["settings"]),
+        policy=spec.get("policy"),
+        classifier=spec.get("classifier"),
+        trajectories=True,
+        diagnostics=True,
         progress=spec.get("progress", False),
-        record_trajectories=True,
-        collect_diagnostics=True,
-    )
+    ).result()
+
+
+def _shas(ckpts: dict, classifier: str = "classifier") -> tuple[tuple[str, str], ...]:
+    return (("policy", ckpts["policy"]["sha256"]), ("classifier", ckpts[classifier]["sha256"]))
 
 
 def reproduce_main(args: ReproduceCommand) -> int:
@@ -233,41 +241,54 @@ def reproduce_main(args: ReproduceCommand) -> int:
     settings = EvalSettings()
     t0 = time.perf_counter()
     local = args.execution.executor == "local"
-    todo = [
-        Cell(
-            f"{lay}__{m}",
-            {
-                "layout": lay,
-                "method": m,
-                "runs": runs,
-                "seed": args.seed,
-                "settings": settings.to_dict(),
-                "policy": _checkpoint(args.policy),
-                "classifier": _checkpoint(args.classifier),
-                "progress": args.progress and local,
-            },
-        )
-        for lay in LAYOUTS
-        for m in PAPER_METHODS
-    ]
     plain = dataclasses.replace(settings, substeps=1)
+
+    def cell(key: str, lay: str, m: str, s: EvalSettings, record: bool) -> Cell:
+        return Cell(
+            key,
+            CubeCell(
+                layout=get_layout(lay),
+                method=m,
+                runs=runs,
+                seed=args.seed,
+                settings=s,
+                policy=_checkpoint(args.policy),
+                classifier=_checkpoint(args.classifier),
+                checkpoints=_shas(ckpts),
+                trajectories=record,
+                diagnostics=record,
+                progress=args.progress and local,
+            ),
+        )
+
+    todo = [cell(f"{lay}__{m}", lay, m, settings, True) for lay in LAYOUTS for m in PAPER_METHODS]
     ddim_todo = [
-        Cell(f"{c.spec['layout']}__none__plain_ddim", {**c.spec, "settings": plain.to_dict()})
-        for c in todo
-        if c.spec["method"] == "none" and args.plain_ddim_row
+        cell(f"{lay}__none__plain_ddim", lay, "none", plain, True)
+        for lay in LAYOUTS
+        if args.plain_ddim_row
     ]
     todo_all = todo + ddim_todo
-    done: dict[str, CellResult] = {}
+
+    def show(c: Cell, d: dict) -> None:
+        print(
+            f"{d['layout']:>14s} {d['method']:>9s}: Blue {100 * d['rates']['blue']:.0f}% "
+            f"({d['wall_s']:.1f} s)",
+            flush=True,
+        )
+
+    def here(spec: CubeCell) -> dict:
+        return spec.run(models=(policy, classifier))
+
+    # Each finished cell is kept in OUT/cells/ (with its traces), so an interrupted run
+    # resumes; a cell file with another identity (checkpoints, settings, runs) is rerun.
     with args.execution.open(max(1, args.threads)) as ex:
-        for cell, r in ex.map(table_cell, todo_all, keys=[c.key for c in todo_all]):
-            done[cell.key] = r
-            print(
-                f"{r.layout:>14s} {r.method:>9s}: Blue {100 * r.to_dict()['rates']['blue']:.0f}% "
-                f"({r.wall_s:.1f} s)",
-                flush=True,
-            )
+        dicts, _ = run_cells(todo_all, here if local else None, args.out, executor=ex, on_done=show)
+    done = {
+        c.key: cell_result(d, load_arrays(args.out, c.key))
+        for c, d in zip(todo_all, dicts, strict=True)
+    }
     results = [done[c.key] for c in todo]
-    cells = [r.to_dict() for r in results]
+    cells = [d for c, d in zip(todo_all, dicts, strict=True) if c in todo]
     eval_s = time.perf_counter() - t0
     config = {
         "command": "ldmg cubes reproduce",
@@ -285,7 +306,7 @@ def reproduce_main(args: ReproduceCommand) -> int:
     }
     out: Path = args.out
     write_results(out / "results.json", config, cells)
-    ddim_cells = [done[c.key].to_dict() for c in ddim_todo]
+    ddim_cells = [d for c, d in zip(todo_all, dicts, strict=True) if c in ddim_todo]
     if ddim_cells:
         write_results(
             out / "unguided_plain_ddim.json",
@@ -389,37 +410,42 @@ def _cell_key(name: str, layout: str, method: str) -> str:
 
 
 def ablation_cell(spec: dict[str, Any]) -> dict[str, Any]:
-    """One ablation cell from its spec (what an executor's worker runs): the cell's dict
-    with its config name, settings and classifier variant. spec: "config", "variant",
-    "layout", "method", "runs", "seed", "settings" (EvalSettings' fields), "policy" /
-    "classifier" checkpoint directories (None: shipped), "progress"."""
-    policy, classifier = spec_models(spec)
+    """One ablation cell from a dict spec: the cell's dict with its config name, settings
+    and classifier variant. spec: "config", "variant", "layout", "method", "runs", "seed",
+    "settings" (EvalSettings' fields), "policy" / "classifier" checkpoint directories (None:
+    shipped), "progress"."""
     settings = EvalSettings(**spec["settings"])
-    r = run_cell(
-        policy,
-        classifier,
-        spec["layout"],
-        spec["method"],
-        spec["runs"],
-        spec["seed"],
-        settings,
+    _, classifier = spec_models(spec)
+    return CubeCell(
+        layout=get_layout(spec["layout"]),
+        method=spec["method"],
+        runs=spec["runs"],
+        seed=spec["seed"],
+        settings=settings,
+        policy=spec.get("policy"),
+        classifier=spec.get("classifier"),
+        labels=_ablation_labels(spec["config"], settings, spec["variant"], classifier.checkpoint),
         progress=spec.get("progress", False),
+    ).run()
+
+
+def _ablation_labels(
+    name: str, settings: EvalSettings, variant: str, checkpoint: dict
+) -> tuple[tuple[str, Any], ...]:
+    return (
+        ("config", name),
+        ("settings", settings.to_dict()),
+        ("classifier", variant),
+        ("classifier_sha256", checkpoint["sha256"]),
     )
-    d = r.to_dict()
-    d.update(
-        config=spec["config"],
-        settings=settings.to_dict(),
-        classifier=spec["variant"],
-        classifier_sha256=classifier.checkpoint["sha256"],
-    )
-    return d
 
 
 def ablation_main(args: ReproduceCommand) -> int:
     """Runs the ablation's cells (this process's shard) through the harness's resumable
     cell runner, on the chosen executor: one JSON file per finished cell, so a killed run
     resumes and shards can run in parallel; results.json and ablation.md are written from
-    the finished cells."""
+    the finished cells. A cell file of other checkpoints, settings, runs or seed is stale
+    and is rerun."""
     runs = args.runs or 200
     try:
         shard = parse_shard(args.shard)
@@ -429,23 +455,24 @@ def ablation_main(args: ReproduceCommand) -> int:
     softmax_ce = default_classifier_path("softmax_ce")
     ckpts["classifier_softmax_ce"] = load_classifier(softmax_ce).checkpoint
     classifiers = {"ce": _checkpoint(args.classifier), "softmax_ce": _checkpoint(softmax_ce)}
+    roles = {"ce": "classifier", "softmax_ce": "classifier_softmax_ce"}
     out: Path = args.out / "ablation"
     local = args.execution.executor == "local"
     todo = [
         Cell(
             _cell_key(name, lay, m),
-            {
-                "config": name,
-                "variant": variant,
-                "layout": lay,
-                "method": m,
-                "runs": runs,
-                "seed": args.seed,
-                "settings": settings.to_dict(),
-                "policy": _checkpoint(args.policy),
-                "classifier": classifiers[variant],
-                "progress": args.progress and local,
-            },
+            CubeCell(
+                layout=get_layout(lay),
+                method=m,
+                runs=runs,
+                seed=args.seed,
+                settings=settings,
+                policy=_checkpoint(args.policy),
+                classifier=classifiers[variant],
+                checkpoints=_shas(ckpts, roles[variant]),
+                labels=_ablation_labels(name, settings, variant, ckpts[roles[variant]]),
+                progress=args.progress and local,
+            ),
         )
         for name, settings, variant, lay, m in _ablation_cells(runs)
     ]
@@ -461,10 +488,9 @@ def ablation_main(args: ReproduceCommand) -> int:
     with execution.open(max(1, args.threads)) as ex:
         cells, complete = run_cells(
             todo,
-            ablation_cell,
+            None,
             out,
             shard=shard,
-            same=lambda d, c: d["runs"] == runs and d["seed"] == args.seed,
             executor=ex,
             assemble_only=args.assemble_only,
             on_done=show,

@@ -101,6 +101,8 @@ class EvalSettings:
         return cls(**{**fields, **overrides})
 
     def __post_init__(self) -> None:
+        if not isinstance(self.substeps, int) or not 1 <= self.substeps <= 100:
+            raise ValueError(f"substeps must be in [1, 100], got {self.substeps!r}")
         if not 1 <= self.horizon <= 100_000:
             raise ValueError(f"horizon must be in [1, 100000], got {self.horizon}")
         if self.n_action_steps is not None and not 1 <= self.n_action_steps <= 64:

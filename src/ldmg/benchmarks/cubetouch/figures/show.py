@@ -96,8 +96,8 @@ class ShowCommand:
     """a JSON file of these options (flags given as well override it)"""
 
     def __post_init__(self) -> None:
-        if isinstance(self.draws, int) and self.draws < 1:
-            raise ValueError(f"draws must be >= 1, got {self.draws}")
+        if isinstance(self.draws, int) and not 1 <= self.draws <= 10_000:
+            raise ValueError(f"draws must be in [1, 10000], got {self.draws}")
 
 
 PROG = "ldmg cubes show"

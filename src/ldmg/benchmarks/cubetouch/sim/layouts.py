@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -242,6 +243,11 @@ def layout_from_dict(
     name = d.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise _fail(source, "name", f"expected a non-empty string, got {name!r}")
+    if not re.fullmatch(r"[A-Za-z0-9_=+-][A-Za-z0-9_.=+-]{0,99}", name):
+        # The name names output files (runs/conditions/NAME.json, OUT/cells/NAME__...).
+        raise _fail(
+            source, "name", f"expected letters, digits and _.=+- (no / or leading .), got {name!r}"
+        )
     if "agent" not in d:
         raise _fail(source, "agent", "missing")
     agent = _parse_point(d["agent"], "agent", source, AGENT_MARGIN, "agent")
@@ -327,6 +333,8 @@ def load_layout(path: str | os.PathLike[str]) -> Layout:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{p}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{p}: JSON nested too deeply to be a layout") from None
     return layout_from_dict(d, source=str(p), default_name=p.stem)
 
 

@@ -120,10 +120,29 @@ def build_config(argv: list[str]) -> TrainPolicyConfig | TrainClassifierConfig:
     return parse(argv).train
 
 
+# What a CubeTouch store holds: state observations of 10 numbers (agent xy, four cube xy),
+# 2-D actions, four cubes (the classifier's classes).
+CUBES_SHAPES = {"obs_dim": 10, "action_dim": 2, "n_classes": 4}
+
+
+def check_cubes_shapes(cfg: TrainPolicyConfig | TrainClassifierConfig) -> None:
+    """A model config that cannot fit CubeTouch's data is a one-line error naming the flag
+    (before the data are read)."""
+    model = cfg.policy if isinstance(cfg, TrainPolicyConfig) else cfg.classifier
+    if getattr(model, "obs_type", "state") != "state":
+        return
+    for name, want in CUBES_SHAPES.items():
+        got = getattr(model, name, want)
+        if got != want:
+            flag = "--" + name.replace("_", "-")
+            raise CliError(f"{flag}: CubeTouch data have {name} {want}, got {got}")
+
+
 def run(cmd: TrainPolicyCommand | TrainClassifierCommand) -> int:
     from ldmg.benchmarks.cubetouch.training.recipes import train_classifier, train_policy
 
     cfg = cmd.train
+    check_cubes_shapes(cfg)
     if cmd.resume and not (Path(cfg.out) / "state" / "train_state.json").exists():
         raise CliError(f"--resume but {cfg.out} has no checkpoint")
     run = train_policy if isinstance(cmd, TrainPolicyCommand) else train_classifier

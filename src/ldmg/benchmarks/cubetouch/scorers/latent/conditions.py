@@ -95,8 +95,17 @@ class ConditionSet:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "") -> ConditionSet:
-        if d.get("format") != FORMAT or d.get("version") != VERSION:
+        if not isinstance(d, dict) or d.get("format") != FORMAT or d.get("version") != VERSION:
             raise ValueError(f"{source}: not an {FORMAT} v{VERSION} file")
+        try:
+            return cls._from_dict(d, source)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            if isinstance(e, ValueError) and str(e).startswith(source):
+                raise
+            raise ValueError(f"{source}: damaged {FORMAT} file ({type(e).__name__}: {e})") from None
+
+    @classmethod
+    def _from_dict(cls, d: dict[str, Any], source: str) -> ConditionSet:
         layout = layout_from_dict(d["layout"], source=source)
         states, steps, stats = {}, {}, {}
         for c, rec in d["outcomes"].items():
@@ -115,7 +124,11 @@ class ConditionSet:
 
     @classmethod
     def load(cls, path: str | Path) -> ConditionSet:
-        return cls.from_dict(json.loads(Path(path).read_text()), source=str(path))
+        try:
+            data = json.loads(Path(path).read_text())
+        except (ValueError, RecursionError) as e:
+            raise ValueError(f"{path}: not a readable JSON file ({type(e).__name__})") from None
+        return cls.from_dict(data, source=str(path))
 
 
 def build_conditions(
