@@ -151,7 +151,7 @@ TABLE = [
             "list.json",
         ],
         "ckpt_list",
-    ),  # noqa: E501
+    ),
     (["calvin", "eval", "--runs", "0"], "--runs"),
     (["cubes", "eval", "--layout", "diagonal", "--out", "o", "--executor", "bogus"], "bogus"),
 ]
