@@ -267,3 +267,11 @@ def test_a_cell_does_not_depend_on_the_cells_run_before_it(tiny, tmp_path):
     again, p2 = run_cell(policy, dynamics, s, "ldmg", 2, 1, **kw)
     assert first.to_dict()["counts"] == again.to_dict()["counts"]
     assert all(np.array_equal(a, b) for a, b in zip(p1, p2, strict=True))
+
+
+def test_the_shipped_models_are_where_eval_looks_for_them():
+    from ldmg.benchmarks.calvin.evaluation.rollout import default_paths
+
+    for phi in ("state", "image"):
+        for k, p in default_paths(phi).items():
+            assert (p / "config.json").is_file() if k != "sets" else p.is_file(), (phi, k, p)

@@ -65,7 +65,8 @@ LAYOUT = "fixed_start"
 TARGET = "move_slider_left"  # the door task reachable from the fixed start (door at 0)
 AVOID = ("turn_on_lightbulb", "turn_on_led")  # switch-on, button-on: J = 2, in this order
 SET_NAMES = ("door_open", "door_close", "switch_on", "button_on")
-CHECKPOINTS = Path(__file__).resolve().parent.parent / "assets" / "checkpoints" / "calvin"
+# The shipped CALVIN models live with the others, in ldmg/assets/checkpoints/calvin.
+CHECKPOINTS = Path(__file__).resolve().parents[3] / "assets" / "checkpoints" / "calvin"
 
 
 def default_paths(phi: str = "state") -> dict[str, Path]:
