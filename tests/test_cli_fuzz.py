@@ -135,6 +135,8 @@ TABLE = [
     (["cubes", "train", "classifier", "--n-classes", "3"], "--n-classes"),
     (["cubes", "conditions", "--layout", "evil.json"], "name"),
     (["cubes", "conditions", "--layout", "diagonal", "--out", "file.txt/x.json"], "--out"),
+    (["cubes", "collect", "--out", "m.zarr", "--episodes", "4"], "manifest"),
+    (["calvin", "collect", "--out", "m.zarr", "--episodes", "1"], "manifest"),
     (["calvin", "collect", "--workers", "0"], "--workers"),
     (["calvin", "collect", "--out", "file.txt", "--overwrite"], "--out"),
     (["calvin", "collect", "--out", "mine", "--overwrite"], "mine"),
@@ -171,6 +173,8 @@ def bad_files(tmp_path, monkeypatch):
     (tmp_path / "workers.json").write_text('{"workers": "x"}')
     layout = {"name": "../../etc/evil", "agent": {"xy": [250, 250]}, "cubes": {}}
     (tmp_path / "evil.json").write_text(json.dumps(layout))
+    (tmp_path / "m.zarr.shards").mkdir()
+    (tmp_path / "m.zarr.shards" / "manifest.json").write_text("[1]")
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "thesis.tex").write_text("keep")
     (tmp_path / "ckpt_list").mkdir()

@@ -212,6 +212,20 @@ def load_shard(path: Path) -> dict[str, np.ndarray] | None:
         return None
 
 
+def read_manifest(path: Path) -> dict[str, Any]:
+    """A shard directory's ``manifest.json`` (a JSON object), else a one-line ValueError
+    naming it."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError, RecursionError) as e:
+        raise ValueError(
+            f"{path}: unreadable shard manifest ({type(e).__name__}); delete it"
+        ) from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a shard manifest must be a JSON object; delete it")
+    return data
+
+
 def _run_one(job: tuple[Callable[..., dict], tuple, str, int]) -> int:
     fn, args, shard_dir, s = job
     write_atomic_npz(shard_path(Path(shard_dir), s), fn(*args))
@@ -236,7 +250,7 @@ def run_shards(
     shard_dir.mkdir(parents=True, exist_ok=True)
     manifest = shard_dir / "manifest.json"
     if manifest.exists():
-        old = json.loads(manifest.read_text())
+        old = read_manifest(manifest)
         if old != json.loads(json.dumps(params)):
             raise ValueError(
                 f"{shard_dir} holds shards of another run ({old}); delete it or rerun with the "

@@ -31,7 +31,13 @@ from ldmg.benchmarks.cubetouch.data.collect_pymunk import collect_shard, work
 from ldmg.benchmarks.cubetouch.data.protocol import PROTOCOLS, ProtocolConfig, get_protocol
 from ldmg.benchmarks.cubetouch.data.store import FORMAT_VERSION, STEP_KEYS, write_store
 from ldmg.harness.cli import parse_with_config
-from ldmg.harness.shards import check_store_target, load_shard, remove_shards, shard_path
+from ldmg.harness.shards import (
+    check_store_target,
+    load_shard,
+    read_manifest,
+    remove_shards,
+    shard_path,
+)
 
 __all__ = [
     "FORMAT_VERSION",
@@ -177,7 +183,7 @@ def collect(
     shard_dir.mkdir(parents=True, exist_ok=True)
     manifest = shard_dir / "manifest.json"
     if manifest.exists():
-        old = _with_protocol(json.loads(manifest.read_text()))
+        old = _with_protocol(read_manifest(manifest))
         if old != params:
             raise ValueError(
                 f"{shard_dir} holds shards of another run ({old}); delete it or rerun with "
