@@ -23,7 +23,12 @@ SRC = str(Path(__file__).resolve().parent.parent / "src")
 
 def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": SRC, "OMP_NUM_THREADS": "1"}
-    code = "import sys; from ldmg.cli import main; sys.exit(main())"
+    # Ctrl-C enabled as in a terminal (a test runner started in the background inherits
+    # SIGINT ignored, and Python then keeps it ignored).
+    code = (
+        "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "from ldmg.cli import main; sys.exit(main())"
+    )
     return subprocess.Popen(
         [sys.executable, "-c", code, *argv], cwd=cwd, env=env, stderr=subprocess.PIPE, text=True
     )

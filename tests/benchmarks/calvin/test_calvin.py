@@ -214,7 +214,7 @@ def test_cli_errors_are_one_line(capsys):
 
     assert cli.main(["calvin", "collect", "--noise", "5"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["ldmg calvin collect: error: noise: expected 0..1, got 5.0"]
+    assert err == ["ldmg calvin collect: error: --noise: noise: expected 0..1, got 5.0"]
     assert cli.main(["calvin", "bogus"]) == 2
 
 
