@@ -26,9 +26,9 @@ TREE: dict[str, tuple[str, dict[str, tuple[str, str]]]] = {
             "train": (f"{B}.training.train", "train the base policy or the classifier"),
             "train-latent": (f"{B}.training.latent", "train the latent path's phi and h_theta"),
             "heldout": (f"{B}.training.latent_heldout", "held-out validation of a trained h_theta"),
-            "train-lerobot": (
-                f"{B}.training.lerobot",
-                "train a LeRobot DiffusionPolicy on a store",
+            "export-lerobot": (
+                f"{B}.data.export_lerobot",
+                "write a store as a LeRobotDataset (LeRobot's dataset API)",
             ),
             "report": (f"{B}.training.report", "the trained models' acceptance numbers and plots"),
             "conditions": (
@@ -82,6 +82,21 @@ TREE: dict[str, tuple[str, dict[str, tuple[str, str]]]] = {
                 "ldmg.studies.calvin.compare",
                 "CALVIN rebuild against CALVIN's files",
             ),
+            "lerobot-table": (
+                "ldmg.studies.lerobot_table",
+                "a LeRobot policy's cells beside the shipped policy's",
+            ),
+            "lerobot-diagnose": (
+                "ldmg.studies.lerobot_diagnose",
+                "a LeRobot policy's action MSE to held-out demos, where it goes",
+            ),
+        },
+    ),
+    "fit": (
+        "scorers fit on a LeRobotDataset (ldmg.integrations.lerobot.load_scorer)",
+        {
+            "classifier": ("ldmg.fit.classifier", "the noise-aware outcome classifier"),
+            "dynamics": ("ldmg.fit.dynamics", "h_theta on phi (state, image or a policy's)"),
         },
     ),
     "bench": (

@@ -17,7 +17,12 @@ from pathlib import Path
 import pytest
 import torch
 
+# No network: LeRobot and huggingface_hub read this when imported (lerobot-train below).
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 pytest.importorskip("lerobot")
+
+import json
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -511,49 +516,248 @@ def test_ldmg_eval_lerobot_errors_are_one_line(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_lerobot_train_writes_a_checkpoint_ldmg_eval_loads(tmp_path):
-    """``ldmg cubes train-lerobot`` on a tiny synthetic store: a few
-    steps, then
-    the saved pretrained_model loads as ``lerobot:DIR`` and acts; the batches follow
-    LeRobot's alignment (chunk t-1 ... t+14, pads marked)."""
-    import json
+# --- The user path: LeRobotDataset -> lerobot-train -> ldmg fit -> steer / ldmg cubes eval ------
 
+# A few steps of each, on a model small enough for the shared machine.
+TINY_TRAIN = {
+    "steps": "2",
+    "batch_size": "8",
+    "save_freq": "2",
+    "log_freq": "1",
+    "policy.down_dims": "[16,32]",
+    "policy.n_groups": "4",
+    "policy.diffusion_step_embed_dim": "16",
+}
+TINY_FIT = ["--steps", "20", "--batch-size", "32", "--eval-every", "10", "--log-every", "10"]
+TINY_FIT += ["--val-fraction", "0.25", "--group-key", "layout_id", "--no-progress"]
+
+
+def ldmg(*argv) -> int:
+    from ldmg.cli import main
+
+    return main([str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def user_path(tmp_path_factory):
+    """A tiny store (16 demonstrations) exported twice (state only; with 32 px images),
+    a LeRobot DiffusionPolicy trained 2 steps by lerobot-train on it (the recipe's flags,
+    offline, an empty HF_HOME), a classifier and a state-phi h_theta fit on it."""
+    from ldmg.benchmarks.cubetouch.data.collect import collect
+    from ldmg.integrations.lerobot.recipe import train_argv
+
+    root = tmp_path_factory.mktemp("user_path")
+    store = root / "cubes.zarr"
+    collect(store, 16, seed=3, workers=1, shard_size=16, progress=False, paths_png=None)
+    data, images = root / "cubes_lerobot", root / "cubes_lerobot_img"
+    assert ldmg("cubes", "export-lerobot", "--data", store, "--out", data, "--no-progress") == 0
+    argv = ["cubes", "export-lerobot", "--data", store, "--out", images, "--images"]
+    assert ldmg(*argv, "--no-progress") == 0
+    # lerobot-train is lerobot.scripts.lerobot_train:main; run in this process (offline:
+    # HF_HUB_OFFLINE is set before lerobot is imported, at the top of this file)
+    from lerobot.scripts import lerobot_train
+
+    train = root / "train"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", ["lerobot-train", *train_argv(data, train, TINY_TRAIN)])
+        lerobot_train.main()
+    policy_dir = train / "checkpoints" / "last" / "pretrained_model_ema"
+    clf = root / "scorer_clf"
+    argv = ["fit", "classifier", "--dataset", data, "--label-key", "outcome", "--out", clf]
+    assert ldmg(*argv, *TINY_FIT) == 0
+    dyn = root / "scorer_dyn"
+    argv = ["fit", "dynamics", "--dataset", data, "--phi", "state", "--label-key", "outcome"]
+    assert ldmg(*argv, "--out", dyn, *TINY_FIT) == 0
+    return {
+        "root": root,
+        "store": store,
+        "data": data,
+        "images": images,
+        "policy": policy_dir,
+        "clf": clf,
+        "dyn": dyn,
+    }
+
+
+def test_export_is_a_lerobot_dataset_of_the_store(user_path):
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from ldmg.benchmarks.cubetouch.data.store import CubeDataset
+    from ldmg.benchmarks.cubetouch.sim.render import render_batch
+
+    store = CubeDataset(user_path["store"])
+    ds = LeRobotDataset("ldmg/cubetouch", root=user_path["images"])
+    assert (ds.num_episodes, ds.num_frames, ds.fps) == (16, store.n_steps, 10)
+    cols = ds.hf_dataset.with_format("numpy")[:]
+    order = np.lexsort((cols["frame_index"], cols["episode_index"]))
+    obs = store.state_obs()
+    assert np.array_equal(cols["observation.state"][order], obs[:, :2])
+    assert np.array_equal(cols["observation.environment_state"][order], obs[:, 2:])
+    assert np.array_equal(cols["action"][order], store.action)
+    ep = cols["episode_index"][order]
+    assert np.array_equal(cols["outcome"][order].reshape(-1), store.labels[ep])
+    assert np.array_equal(cols["layout_id"][order].reshape(-1), store.layout_ids[ep])
+    frames = render_batch(store.agent_pos[:5], store.cube_pos[:5], store.cube_angle[:5], 32)
+    assert np.array_equal(cols["observation.images.top"][order][:5], frames)
+    item = ds[0]  # LeRobot's own item path (channel-first float image)
+    assert item["observation.images.top"].shape == (3, 32, 32)
+    meta = json.loads((user_path["images"] / "meta" / "ldmg.json").read_text())
+    assert meta["outcome_names"] == ["blue", "red", "green", "yellow"] and meta["episodes"] == 16
+
+
+def test_lerobot_train_recipe_runs_offline_and_loads_as_lerobot_dir(user_path):
+    """lerobot-train (LeRobot's own entry point) with the recipe's flags, offline, on the
+    exported dataset: the checkpoint is the recipe's policy, and its preprocessor normalises
+    a frame as ldmg.integrations.lerobot.dataset.normalize does (the space ldmg fit works in)."""
+    import huggingface_hub.constants
     import numpy as np
 
-    from ldmg.benchmarks.cubetouch.data.store import CubeDataset, CubeWindows, write_store
-    from ldmg.benchmarks.cubetouch.training import lerobot as lerobot_train
+    from ldmg.integrations.lerobot.dataset import normalize, read_dataset
     from ldmg.integrations.lerobot.eval_policy import load_lerobot_policy
 
-    rng = np.random.default_rng(0)
-    lengths = [30, 25, 40, 35]
-    n = sum(lengths)
-    data = {
-        "agent_pos": rng.uniform(50, 460, (n, 2)),
-        "agent_vel": rng.normal(size=(n, 2)),
-        "cube_pos": rng.uniform(50, 460, (n, 4, 2)),
-        "cube_angle": np.zeros((n, 4)),
-        "action": rng.uniform(-0.8, 0.8, (n, 2)),
-    }
-    store = tmp_path / "tiny.zarr"
-    write_store(store, data, np.cumsum(lengths), np.arange(4), np.arange(4))
-    w = CubeWindows(CubeDataset(store), obs_horizon=2, action_horizon=16, action_offset=-1)
-    b = lerobot_train.lerobot_batch(w, np.array([0, 29]))  # the first and last step of ep 0
-    assert b["observation.state"].shape == (2, 2, 2)
-    assert b["observation.environment_state"].shape == (2, 2, 8)
-    assert b["action_is_pad"][0].tolist() == [True] + [False] * 15
-    assert b["action_is_pad"][1].tolist() == [False, False] + [True] * 14
-    assert torch.equal(b["action"][1, 1], torch.from_numpy(data["action"][29]).float())
-    out = tmp_path / "run"
-    argv = ["--data", str(store), "--out", str(out), "--steps", "3", "--batch-size", "8"]
-    argv += ["--log-every", "1", "--checkpoint-every", "2", "--val-fraction", "0.25"]
-    assert lerobot_train.main(argv) == 0
-    summary = json.loads((out / "train_summary.json").read_text())
-    assert summary["steps"] == 3 and summary["stopped_by"] == "steps"
-    assert len((out / "train_log.jsonl").read_text().splitlines()) == 3
-    adapter = load_lerobot_policy(f"lerobot:{out / 'pretrained_model'}")
-    assert adapter.checkpoint["extra"]["step"] == 3
+    assert huggingface_hub.constants.HF_HUB_OFFLINE  # no hub access was possible
+    adapter = load_lerobot_policy(f"lerobot:{user_path['policy']}")
     cfg = adapter.policy.config
     assert (cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps) == (16, 2, 14)
-    assert (cfg.noise_scheduler_type, cfg.num_inference_steps) == ("DDIM", 10)
+    assert (cfg.noise_scheduler_type, cfg.num_inference_steps, cfg.drop_n_last_frames) == (
+        "DDIM",
+        10,
+        0,
+    )
+    assert str(cfg.normalization_mapping["ENV"].value) == "MIN_MAX"
     act = adapter.predict_action(cube_obs(2), generator=torch.Generator().manual_seed(0))
     assert act["action_pred"].shape == (2, 14, 2)
+    keys = ["observation.state", "observation.environment_state"]
+    data = read_dataset(user_path["data"], keys)
+    frame = {k: torch.from_numpy(data.columns[k][:7]) for k in keys}
+    got = adapter.pre(frame)
+    for k in keys:
+        want = normalize(data.columns[k][:7], data.stats[k], "min_max")
+        assert np.allclose(got[k].numpy(), want, atol=1e-6), k
+
+
+def test_docs_page_shows_the_recipe():
+    from ldmg.integrations.lerobot.recipe import command
+
+    page = (ROOT / "docs" / "guides" / "lerobot-path.md").read_text()
+    assert command("data/cubes_lerobot", "runs/lerobot") in page
+
+
+def _policy_and_cond(user_path):
+    policy, pre, post = load_policy(user_path["policy"])
+    obs = {
+        "observation.state": torch.rand(4, 2, generator=torch.Generator().manual_seed(1)) - 0.5,
+        "observation.environment_state": torch.rand(
+            4, 8, generator=torch.Generator().manual_seed(2)
+        )
+        - 0.5,
+    }
+    return policy, pre, post, obs
+
+
+def test_fitted_classifier_is_a_scorer_steer_takes(user_path):
+    from ldmg.integrations.lerobot import load_scorer
+
+    policy, pre, _post, obs = _policy_and_cond(user_path)
+    scorer = load_scorer(user_path["clf"])
+    scorer.check_policy(policy)
+    assert scorer.classes == [0, 1, 2, 3] and (scorer.target, scorer.avoid) == (0, [1, 2, 3])
+    seen = []
+
+    def spy(x, k, cond):
+        seen.append(scorer.observation(cond))
+        return scorer(x, k, cond)
+
+    batch = pre(dict(obs))
+    with steer(policy, spy, GuidanceConfig(rule="ldmg", repeats=1)) as st:
+        torch.manual_seed(0)
+        policy.select_action(batch)
+    assert st.scorer_calls == 10
+    want = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
+    assert torch.allclose(seen[-1], want)  # the scorer reads the policy's normalised obs
+    # positive guidance raises the classifier's log p(target) of the sampled chunk
+    model, logp = scorer.model, {}
+    for rule in ("none", "positive"):
+        with steer(policy, scorer, GuidanceConfig(rule=rule, scale=2.0, repeats=1)):
+            torch.manual_seed(0)
+            chunk = policy.diffusion.conditional_sample(4, global_cond=_global_cond(policy, batch))
+        k0 = torch.zeros(4, dtype=torch.long)
+        logp[rule] = model.log_probs(want, chunk, k0)[:, 0].mean().item()
+    assert logp["positive"] > logp["none"], logp
+
+
+def _global_cond(policy, batch):
+    keys = ("observation.state", "observation.environment_state")
+    b = {k: batch[k][:, None].expand(batch[k].shape[0], 2, *batch[k].shape[1:]) for k in keys}
+    return policy.diffusion._prepare_global_conditioning(b)
+
+
+def test_fitted_dynamics_scorers_steer(user_path):
+    """h_theta on each phi: the named state features, the autoencoder trained on the
+    dataset's images (frames handed over with observe()), the policy's own encoder."""
+    from ldmg.integrations.lerobot import load_scorer
+
+    policy, pre, post, obs = _policy_and_cond(user_path)
+    root = user_path["root"]
+    img, pol = root / "scorer_img", root / "scorer_pol"
+    base = ["fit", "dynamics", "--label-key", "outcome", *TINY_FIT]
+    argv = [*base, "--dataset", user_path["images"], "--phi", "image", "--phi-steps", "10"]
+    assert ldmg(*argv, "--latent-dim", "8", "--out", img) == 0
+    argv = [*base, "--dataset", user_path["data"], "--phi", "policy"]
+    assert ldmg(*argv, "--policy", user_path["policy"], "--out", pol) == 0
+    for path in (user_path["dyn"], img, pol):
+        scorer = load_scorer(path)
+        scorer.check_policy(policy)
+        if scorer.phi is not None:
+            with pytest.raises(ValueError, match="observe"):
+                scorer.latent(None)
+            scorer.observe(torch.randint(0, 256, (4, 32, 32, 3), dtype=torch.uint8))
+        with steer(policy, scorer, GuidanceConfig(rule="ldmg", repeats=1)) as st:
+            torch.manual_seed(0)
+            a = post(policy.select_action(pre(dict(obs))))
+        assert a.shape == (4, 2) and st.scorer_calls == 10, path
+        assert len(scorer.tensors["label_0"]) == 4  # the final frames of the 4 blue demos
+    meta = json.loads((pol / "scorer.json").read_text())
+    assert meta["phi"]["per_step_dim"] == 10  # a state policy encodes state + env state
+
+
+def test_ldmg_eval_takes_a_fitted_scorer(user_path):
+    out = user_path["root"] / "eval"
+    argv = ["cubes", "eval", "--layout", "cube_blockade", "--methods", "none,ldmg", "--runs", "3"]
+    argv += ["--horizon", "10", "--policy", f"lerobot:{user_path['policy']}"]
+    argv += ["--scorer", user_path["clf"], "--out", out, "--no-progress", "--threads", "1"]
+    assert ldmg(*argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert [c["runs"] for c in res["cells"]] == [3, 3]
+    sc = res["config"]["scorer"]
+    assert sc["kind"] == "fitted_classifier" and sc["name"] == "scorer_clf"
+    assert sc["sha256"] == json.loads((user_path["clf"] / "scorer.json").read_text())["sha256"]
+    assert (sc["target"], sc["avoid"]) == (0, [1, 2, 3])  # cube_blockade: blue, avoid the rest
+
+
+def test_bad_input_is_one_line_naming_the_key_or_shape(user_path, tmp_path, capsys):
+    import shutil
+
+    data, policy = user_path["data"], f"lerobot:{user_path['policy']}"
+    (tmp_path / "empty").mkdir()
+    bad_shape = tmp_path / "clf_h8"
+    shutil.copytree(user_path["clf"], bad_shape)
+    meta = json.loads((bad_shape / "scorer.json").read_text())
+    (bad_shape / "scorer.json").write_text(json.dumps({**meta, "horizon": 8}))
+    out = tmp_path / "out"
+    fit = ["fit", "classifier", "--out", out, "--no-progress"]
+    ev = ["cubes", "eval", "--layout", "cube_blockade", "--runs", "1", "--out", out]
+    cases = [
+        ([*fit, "--dataset", tmp_path / "empty", "--label-key", "outcome"], "not a LeRobotDataset"),
+        ([*fit, "--dataset", data, "--label-key", "nope"], "'nope'"),
+        ([*fit, "--dataset", data, "--label-key", "task_index"], "one class"),
+        ([*fit, "--dataset", data, "--label-key", "outcome", "--target", "7"], "--target 7"),
+        ([*ev, "--policy", policy, "--scorer", bad_shape], "(horizon, action_dim) (16, 2)"),
+        ([*ev, "--scorer", user_path["clf"]], "needs --policy lerobot:DIR"),
+    ]
+    for argv, word in cases:
+        assert ldmg(*argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and word in err, err
+        assert not out.exists(), argv

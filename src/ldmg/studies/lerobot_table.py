@@ -122,7 +122,12 @@ def make(cmd: LeRobotTableCommand) -> tuple[str, dict[str, Any]]:
         if runs == 200 and not lr200:
             continue
         for lay in layouts:
-            text.append(f"### {lay}, {runs} runs per cell, seed 0\n")
+            got = sorted({c["runs"] for _, cells in rows for k, c in cells.items() if k[0] == lay})
+            seeds = sorted(
+                {c["seed"] for _, cells in rows for k, c in cells.items() if k[0] == lay}
+            )
+            n = " / ".join(map(str, got or [runs]))
+            text.append(f"### {lay}, {n} runs per cell, seed {', '.join(map(str, seeds))}\n")
             text.append(table(lay, methods, rows) + "\n")
 
     def keep(cells: dict) -> list[dict]:

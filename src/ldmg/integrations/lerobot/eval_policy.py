@@ -7,7 +7,7 @@ histories (B, To, 10), the guidance of ``sampler.guidance`` (rule, s, the M repe
 into LeRobot's own sampling loop by :func:`ldmg.integrations.lerobot.steer`.
 
 - Observations: the env's 10-d state observation split as the policy was trained
-  (:mod:`ldmg.benchmarks.cubetouch.training.lerobot`): ``observation.state`` the agent's xy,
+  (:mod:`ldmg.benchmarks.cubetouch.data.export_lerobot`): ``observation.state`` the agent's xy,
   ``observation.environment_state`` the cubes' xy; LeRobot's preprocessor normalises them.
 - Sampling: ``policy.predict_action_chunk`` (what ``select_action`` calls when its queue is
   empty) on the whole batch, the queues cleared; the prior noise is drawn from the runner's
@@ -163,7 +163,9 @@ class LeRobotCubePolicy:
         seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         wrapped = None
         if scorer is not None and guidance.guided:
-            wrapped = ActionUnitsScorer(scorer, {"obs": obs})
+            # a scorer fit by ``ldmg fit`` reads LeRobot's normalised chunk and conditioning
+            lerobot_space = getattr(scorer, "reads_lerobot_cond", False)
+            wrapped = scorer if lerobot_space else ActionUnitsScorer(scorer, {"obs": obs})
         with (
             torch.random.fork_rng(devices=[]),
             steer(self.policy, wrapped, guidance, unnormalize=self.unnormalize) as st,

@@ -24,6 +24,7 @@ from ldmg.benchmarks.cubetouch.evaluation.rollout import (
     run_cell,
     run_cell_spec,
 )
+from ldmg.benchmarks.cubetouch.scorers.fitted import load_fitted_factory
 from ldmg.benchmarks.cubetouch.scorers.latent.options import ScorerOptions, build_scorer_factory
 from ldmg.benchmarks.cubetouch.scorers.oracle import OracleConfig, OracleScorerFactory
 from ldmg.benchmarks.cubetouch.sim.layouts import Layout, get_layout
@@ -209,8 +210,10 @@ def _check_lerobot(cmd: EvalCommand, methods: list[str]) -> None:
         raise CliError(
             f"--policy lerobot:DIR: runs the guidance rules only, not {', '.join(strategies)}"
         )
-    if cmd.scorer.scorer != "classifier":
-        raise CliError("--policy lerobot:DIR: runs with --scorer classifier only")
+    if cmd.scorer.scorer != "classifier" and not cmd.scorer.fitted:
+        raise CliError(
+            "--policy lerobot:DIR: runs with --scorer classifier or a scorer fit by `ldmg fit`"
+        )
     if cmd.diagnostics:
         raise CliError("--policy lerobot:DIR: --diagnostics are not recorded")
 
@@ -262,11 +265,21 @@ def run(cmd: EvalCommand) -> int:
     settings = cmd.settings
     if is_lerobot_spec(cmd.policy):
         _check_lerobot(cmd, methods)
+    elif cmd.scorer.fitted:
+        raise CliError(f"--scorer {cmd.scorer.scorer}: a fitted scorer needs --policy lerobot:DIR")
     policy, classifier, ckpts = load_models(cmd.policy, cmd.classifier)
     check_sampler(policy, settings)
-    if is_lerobot_spec(cmd.policy):
+    factory: Any = None
+    if cmd.scorer.fitted:  # ``ldmg fit``: scores LeRobot's normalised chunk and conditioning
+        factory = load_fitted_factory(cmd.scorer.scorer)
+        try:
+            factory.scorer.check_policy(policy.policy)
+        except ValueError as err:
+            raise CliError(f"--scorer {cmd.scorer.scorer}: {err}") from None
+    elif is_lerobot_spec(cmd.policy):
         policy.check_classifier(classifier)
-    factory = build_scorer_factory(cmd.scorer)  # None for --scorer classifier and oracle
+    if factory is None:
+        factory = build_scorer_factory(cmd.scorer)  # None for --scorer classifier and oracle
     if cmd.scorer.scorer == "oracle":
         oracle = cmd.oracle.config(cmd.scorer.variant, settings.n_action_steps)
         factory = OracleScorerFactory(policy, oracle)

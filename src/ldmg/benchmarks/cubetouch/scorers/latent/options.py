@@ -32,9 +32,10 @@ SCORERS = (
 class ScorerOptions:
     """The scorer, and the latent scorer's options (with ``--scorer latent``)."""
 
-    scorer: Literal["classifier", "latent", "oracle"] = "classifier"
-    """classifier (Table I), latent (phi + h_theta, eqs. 1, 3, 4) or oracle (the exact
-    simulated future, ldmg.benchmarks.cubetouch.scorers.oracle)"""
+    scorer: str = "classifier"
+    """classifier (Table I), latent (phi + h_theta, eqs. 1, 3, 4), oracle (the exact
+    simulated future, ldmg.benchmarks.cubetouch.scorers.oracle), or a scorer directory
+    fit by `ldmg fit` (with --policy lerobot:DIR)"""
     phi: Literal["image", "state"] = "image"
     """the latent encoder: image or state"""
     variant: Literal["endpoint", "path"] | None = None
@@ -57,12 +58,20 @@ class ScorerOptions:
     conditions_seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.scorer not in SCORERS:
-            raise ValueError(f"scorer must be one of {SCORERS}, got {self.scorer!r}")
+        if self.scorer not in SCORERS and not self.fitted:
+            raise ValueError(
+                f"scorer must be one of {SCORERS} or a directory fit by `ldmg fit` "
+                f"(with scorer.json), got {self.scorer!r}"
+            )
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if isinstance(self.n_conditions, bool) or self.n_conditions < 1:
             raise ValueError(f"n_conditions must be >= 1, got {self.n_conditions}")
+
+    @property
+    def fitted(self) -> bool:
+        """Whether ``scorer`` names a scorer directory fit by ``ldmg fit``."""
+        return self.scorer not in SCORERS and (Path(self.scorer) / "scorer.json").is_file()
 
 
 def build_scorer_factory(options: ScorerOptions) -> LatentScorerFactory | None:

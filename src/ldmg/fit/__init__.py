@@ -1,0 +1,1 @@
+"""``ldmg fit``: scorers fit on a LeRobotDataset (see ldmg.integrations.lerobot.scorer)."""
