@@ -496,7 +496,10 @@ def test_ldmg_eval_lerobot_errors_are_one_line(tmp_path, capsys):
         ([f"lerobot:{tmp_path / 'missing'}"], "config.json"),
         ([f"lerobot:{tmp_path}"], "DiffusionPolicy"),
         ([f"lerobot:{tmp_path / 'ok'}", "--methods", "best_of_n"], "guidance rules only"),
-        ([f"lerobot:{tmp_path / 'ok'}", "--scorer", "oracle"], "--scorer classifier or a scorer fit"),
+        (
+            [f"lerobot:{tmp_path / 'ok'}", "--scorer", "oracle"],
+            "--scorer classifier or a scorer fit",
+        ),
     ]
     for spec, word in cases:
         argv = [
