@@ -508,8 +508,8 @@ def lerobot_page(root: Path) -> str:
         ]
     intro = [
         "A LeRobot `DiffusionPolicy` trained on the same demonstrations "
-        "(`ldmg cubes train-lerobot`) against this project's policy, both steered by the "
-        "shipped classifier."
+        "(by the project's earlier LeRobot training loop, since replaced by `lerobot-train`) "
+        "against this project's policy, both steered by the shipped classifier."
     ]
     return _page("LeRobot comparison", intro, body)
 
