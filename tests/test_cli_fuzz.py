@@ -33,6 +33,11 @@ REQUIRED = {
     "ldmg cubes eval": ["--layout", "diagonal", "--out", "o"],
     "ldmg cubes conditions": ["--layout", "diagonal"],
     "ldmg cubes heldout": ["--dynamics", "d", "--latent-cache", "c"],
+    "ldmg cubes export-lerobot": ["--data", "d.zarr", "--out", "o"],
+    "ldmg study lerobot-table": ["--lerobot", "l"],
+    "ldmg study lerobot-diagnose": ["--policy", "p"],
+    "ldmg fit classifier": ["--dataset", "d", "--label-key", "outcome", "--out", "o"],
+    "ldmg fit dynamics": ["--dataset", "d", "--out", "o"],
 }
 
 

@@ -216,7 +216,8 @@ def test_eval_tiny_with_image_phi_writes_results(tiny, tmp_path):
     res = run_eval(cfg)
     assert res["complete"] and res["cells"] == 2
     data = json.loads((cfg.out / "results.json").read_text())
-    assert data["config"]["phi"] == "image" and data["config"]["encoder"] == str(enc_dir)
+    assert data["config"]["phi"] == "image"
+    assert len(data["config"]["models"]["encoder"]["sha256"]) == 64
     ldmg = next(c for c in data["cells"] if c["method"] == "ldmg")
     assert ldmg["phi_frames_rendered"] >= 2 and sum(ldmg["counts"].values()) == 2
     assert (cfg.out / "table.md").read_text().startswith("phi = image")
