@@ -202,13 +202,15 @@ class DiffusionPolicy(nn.Module):
         return F.mse_loss(pred, target)
 
     # -- acting ---------------------------------------------------------------------------
-    def default_sampler(self, guidance: Any = None) -> Any:
+    def default_sampler(self, guidance: Any = None, score_on: str | None = None) -> Any:
         """The sampler of this policy's objective on its schedule, with ``guidance`` (a
-        :class:`ldmg.sampler.GuidanceConfig`; None: unguided)."""
+        :class:`ldmg.sampler.GuidanceConfig`; None: unguided); ``score_on`` sets a flow
+        sampler's :attr:`ldmg.flow.FlowConfig.score_on` (None: its default)."""
         if self.config.objective == "flow":
             from ldmg.flow import FlowConfig, GuidedFlowSampler
 
-            flow = FlowConfig(num_steps=self.config.schedule.num_inference_steps)
+            steps = self.config.schedule.num_inference_steps
+            flow = FlowConfig(num_steps=steps, **({"score_on": score_on} if score_on else {}))
             return GuidedFlowSampler(flow, guidance, schedule=self.config.schedule)
         from ldmg.sampler import GuidedDDIMSampler
 

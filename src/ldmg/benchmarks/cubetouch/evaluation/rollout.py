@@ -169,12 +169,8 @@ def make_sampler(policy: Any, guidance: GuidanceConfig, settings: EvalSettings) 
     """The sampler of ``policy``'s objective with ``guidance`` (checked against
     ``settings.sampler``)."""
     check_sampler(policy, settings)
-    if settings.sampler == "flow":
-        from ldmg.flow import FlowConfig, GuidedFlowSampler
-
-        steps = policy.config.schedule.num_inference_steps
-        flow = FlowConfig(num_steps=steps, score_on=settings.flow_score_on)
-        return GuidedFlowSampler(flow, guidance, schedule=policy.config.schedule)
+    if settings.sampler == "flow":  # a flow policy is always a DiffusionPolicy
+        return policy.default_sampler(guidance, score_on=settings.flow_score_on)
     return GuidedDDIMSampler(policy.config.schedule, guidance)
 
 
